@@ -11,11 +11,11 @@ from server.sim.model import TaskModel
 from study_protocol import load_protocol
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = (REPO / ".." / "shared").resolve()
+FIXTURES = REPO / "tests" / "fixtures"  # data, with their origin in tests/fixtures/README.md
 
 
 def read_jsonl(name: str) -> list[dict]:
-    path = SHARED / "fixtures" / name
+    path = FIXTURES / name
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 

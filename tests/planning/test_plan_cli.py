@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-SHARED = Path(__file__).resolve().parents[2] / ".." / "shared"
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
 def _plan(stdin: str, *args: str) -> list[dict]:
@@ -21,7 +21,7 @@ def _plan(stdin: str, *args: str) -> list[dict]:
 
 @pytest.mark.parametrize("mode", ["exact", "paper"])
 def test_plan_answers_every_fixture_line(mode):
-    lines = [line for line in (SHARED / "fixtures" / "planner_cases.jsonl").read_text().splitlines()
+    lines = [line for line in (FIXTURES / "planner_cases.jsonl").read_text().splitlines()
              if line.strip() and json.loads(line)["horizon"] <= 3]
     out = _plan("\n".join(lines) + "\n", "--mode", mode, "--budget-s", "0")
     assert len(out) == len(lines)

@@ -1,9 +1,6 @@
-"""The exact planner against the shared fixtures, brute force and the paper's Algorithm 1."""
+"""The exact planner against the fixtures (tests/fixtures/), brute force and the paper's Algorithm 1."""
 
 from __future__ import annotations
-
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,10 +10,9 @@ from server.planning import plan
 from server.planning.brute import brute_force, joint_plan_values
 from server.planning.tree import CarTree
 from server.sim.model import ACTIONS, Action, CarState
+from tests.conftest import read_jsonl
 
-SHARED = Path(__file__).resolve().parents[2] / ".." / "shared"
-CASES = [json.loads(line) for line in (SHARED / "fixtures" / "planner_cases.jsonl").read_text().splitlines()
-         if line.strip()]
+CASES = read_jsonl("planner_cases.jsonl")
 
 
 def _args(case: dict) -> tuple:
