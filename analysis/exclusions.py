@@ -9,6 +9,8 @@ are left out. The rules (the protocol's `exclusions` table and the study design)
 4. simulated participants and simulated trials, unless simulated data are asked for;
 5. aborted trials (the participant dropped out of the trial; its record is incomplete), and trials
    without an outcome (still running when the data were exported).
+Participants screened out by the protocol's eligibility rules (step `screened_out`) have no trials, so
+no rule needs to remove them; they are never analysed, and a note counts them.
 """
 
 from __future__ import annotations
@@ -87,6 +89,9 @@ def apply_exclusions(data: ExportData, protocol: Protocol, *, include_simulated:
         steps.append(ExclusionStep(rule=rule, description=description, participants=len(before - after),
                                    trials=int(removed.sum())))
     notes = []
+    if "step" in parts.columns and (screened := int((parts["step"] == "screened_out").sum())):
+        notes.append(f"{screened} participant(s) were screened out after the demographics (the protocol's "
+                     "eligibility rules) and drove no trial; they are not analysed.")
     if not need_licence:
         notes.append("The protocol does not require a driving licence; participants without one are analysed.")
     if include_sim:

@@ -28,6 +28,15 @@ def _format_validation(path: Path, err: ValidationError) -> str:
     return "\n".join(lines)
 
 
+def uses_screen_out(raw: dict) -> bool:
+    """Whether a protocol's TOML has eligibility rules (or names a screened-out text), so that its
+    screened-out text is read."""
+    rules = raw.get("eligibility")
+    texts = raw.get("texts")
+    return (isinstance(rules, dict) and any(rules.get(k) is not None for k in ("driving_licence", "age_min", "age_max"))
+            or isinstance(texts, dict) and "screened_out" in texts)
+
+
 def load_protocol(path: str | Path | None = None) -> Protocol:
     """Read a protocol TOML file and the Markdown texts it names (paths relative to the file)."""
     path = Path(path) if path is not None else DEFAULT_PROTOCOL_PATH
@@ -41,8 +50,10 @@ def load_protocol(path: str | Path | None = None) -> Protocol:
         raise ProtocolError(f"{path}: text_content: is filled from the Markdown files, not written here")
     texts = raw.get("texts", {}) if isinstance(raw.get("texts", {}), dict) else {}
     content: dict[str, str] = {}
-    for key, default in (("consent", "consent.md"), ("instructions", "instructions.md"),
-                         ("debrief", "debrief.md")):
+    keys = [("consent", "consent.md"), ("instructions", "instructions.md"), ("debrief", "debrief.md")]
+    if uses_screen_out(raw):
+        keys.append(("screened_out", "screened_out.md"))
+    for key, default in keys:
         name = texts.get(key, default)
         if not isinstance(name, str):
             continue  # the schema reports the wrong type below

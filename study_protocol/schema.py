@@ -48,6 +48,10 @@ class Planner(_Strict):
         "random", description="how one of several optimal first robot actions is chosen"
     )
     tie_tolerance: float = Field(1e-9, ge=0, description="values within this are equal")
+    safety: Literal["none", "one-step", "viable"] = Field(
+        "viable", description="safety layer over the robot's first action: none (the planner as published), "
+        "one-step or viable (server/planning/safety.py)"
+    )
 
 
 class Condition(_Strict):
@@ -143,12 +147,48 @@ class Texts(_Strict):
     consent: str = "consent.md"
     instructions: str = "instructions.md"
     debrief: str = "debrief.md"
+    screened_out: str = Field("screened_out.md", description="shown to a participant screened out by [eligibility] "
+                              "(read only when the protocol has eligibility rules)")
 
 
 class Crowdsourcing(_Strict):
     external_id_param: str = Field("PROLIFIC_PID", description="URL parameter holding the external id")
     completion_url: str = Field("", description="redirect after the debrief ('' for none)")
     completion_code: str = Field("", description="fixed completion code ('' to generate one each)")
+
+
+class Eligibility(_Strict):
+    """Who may take part, judged on the demographics answers. A participant who does not meet a rule
+    is screened out right after the demographics: shown `texts.screened_out`, never driving. A rule
+    left out (None) accepts every answer."""
+
+    driving_licence: bool | None = Field(None, description="the answer required to 'Do you hold a driving licence?'")
+    age_min: int | None = Field(None, ge=0, description="youngest age taken [years]")
+    age_max: int | None = Field(None, ge=0, description="oldest age taken [years]")
+    completion_code: str = Field("", description="fixed code shown when screened out ('' to generate one "
+                                 "each, marked apart from the completion codes); must differ from "
+                                 "crowdsourcing.completion_code")
+    completion_url: str = Field("", description="redirect after the screened-out text ('' for none); may hold {code}")
+
+    @property
+    def active(self) -> bool:
+        return self.driving_licence is not None or self.age_min is not None or self.age_max is not None
+
+    def unmet(self, *, age: int, driving_licence: bool) -> str | None:
+        """Why answers do not meet the rules (None: they do)."""
+        if self.driving_licence is not None and driving_licence != self.driving_licence:
+            return "holds a driving licence" if driving_licence else "no driving licence"
+        if self.age_min is not None and age < self.age_min:
+            return f"younger than {self.age_min}"
+        if self.age_max is not None and age > self.age_max:
+            return f"older than {self.age_max}"
+        return None
+
+    @model_validator(mode="after")
+    def _ages(self) -> Eligibility:
+        if self.age_min is not None and self.age_max is not None and self.age_min > self.age_max:
+            raise ValueError("age_min exceeds age_max")
+        return self
 
 
 class Exclusions(_Strict):
@@ -178,6 +218,7 @@ class Protocol(_Strict):
     texts: Texts = Texts()
     crowdsourcing: Crowdsourcing = Crowdsourcing()
     exclusions: Exclusions = Exclusions()
+    eligibility: Eligibility = Eligibility()
     # Markdown contents, filled in by the loader from `texts`; not written in the TOML file.
     text_content: dict[str, str] = Field(default_factory=dict)
 
@@ -202,6 +243,13 @@ class Protocol(_Strict):
             raise ValueError("planner.step_s must be a whole number of dynamics.dt_s")
         if self.car.width_m >= self.road.lane_width_m:
             raise ValueError("car.width_m must be smaller than road.lane_width_m")
+        el, cs = self.eligibility, self.crowdsourcing
+        if el.completion_code and el.completion_code == cs.completion_code:
+            raise ValueError("eligibility.completion_code must differ from crowdsourcing.completion_code "
+                             "(a screened-out participant's code must tell them apart)")
+        if el.completion_url and el.completion_url == cs.completion_url and "{code}" not in el.completion_url:
+            raise ValueError("eligibility.completion_url must differ from crowdsourcing.completion_url "
+                             "(or carry {code})")
         return self
 
     @property

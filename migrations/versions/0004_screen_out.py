@@ -19,6 +19,8 @@ depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
+    # No column is needed: participants.step (String(32)) holds "screened_out", participants.completion_code
+    # the screened-out code, and the event log ("screened_out", with the unmet rule) says why and when.
     pass
 
 

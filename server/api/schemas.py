@@ -66,7 +66,8 @@ class CompletionOut(BaseModel):
 
 
 class ParticipantState(BaseModel):
-    step: Literal["consent", "demographics", "instructions", "trial", "questions", "debrief", "declined"]
+    step: Literal["consent", "demographics", "instructions", "trial", "questions", "debrief", "declined",
+                  "screened_out"]
     trial_index: int
     trials_total: int
     practice: bool
@@ -76,6 +77,7 @@ class ParticipantState(BaseModel):
     questions: list[QuestionOut] | None = None
     demographics: DemographicsOptions | None = None
     completion: CompletionOut | None = None
+    preview: PreviewOut | None = None
 
 
 class ErrorDetail(BaseModel):
@@ -175,5 +177,27 @@ class ErrorMsg(BaseModel):
     message: str
 
 
+class PreviewFrame(BaseModel):
+    type: Literal["frame"]
+    tick: int
+    t: float
+    human: CarFrame
+    robot: CarFrame
+    robot_signal: Literal["left", "right"] | None
+    distance_to_end_m: float
+
+
+class PreviewOut(BaseModel):
+    """The instructions' pictures: the renderer's part of `hello` and one frame to draw."""
+
+    road: RoadInfo
+    car: CarInfo
+    human: AgentInfo
+    robot: AgentInfo
+    frame: PreviewFrame
+
+
 SERVER_MESSAGES = {"hello": HelloMsg, "frame": FrameMsg, "countdown": CountdownMsg, "paused": PausedMsg,
                    "trial_end": TrialEndMsg, "error": ErrorMsg}
+
+ParticipantState.model_rebuild()  # its `preview` is defined below it, beside the socket shapes it reuses

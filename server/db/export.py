@@ -37,6 +37,7 @@ from pathlib import Path
 
 from sqlalchemy import Connection, Engine, func, select
 
+from server import provenance
 from server.db.database import Database
 from server.db.models import Event, Participant, Response, Study, Tick, Trial
 from server.db.queries import ANSWER_COLUMNS, questions
@@ -84,6 +85,10 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("protocol_hash", "string", "", "SHA-256 of the protocol's canonical JSON (protocol_study<ID>.json)"),
         _c("created_at", "datetime", "UTC", "when the study was created"),
         _c("participants", "integer", "", "participants who joined"),
+        _c("software_version", "string", "", "version of the merge-study package that created the study "
+           "(empty: created before versions were recorded)"),
+        _c("software_commit", "string", "", "git commit of the code that created the study (empty: it did not "
+           "run from a git checkout, or created before commits were recorded)"),
     ),
     "participants": (
         _PID, _STUDY,
@@ -95,11 +100,13 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("driving_licence", "boolean", "", "self-reported: holds a driving licence"),
         _c("consent_at", "datetime", "UTC", "when consent was given (empty: never)"),
         _c("step", "string", "", "where in the flow the participant is or stopped (consent, demographics, "
-           "instructions, trial, questions, debrief, done)"),
+           "instructions, trial, questions, debrief, done; declined: did not consent; screened_out: did not "
+           "meet the protocol's eligibility rules, ended after the demographics without a trial)"),
         _c("current_trial_index", "integer", "", "the trial index the participant is at or stopped at"),
         _c("completed", "boolean", "", "finished the whole study (reached the end of the flow)"),
         _c("completed_at", "datetime", "UTC", "when the study was finished (empty: not finished)"),
-        _c("completion_code", "string", "", "the completion code shown at the end (empty: not finished)"),
+        _c("completion_code", "string", "", "the completion code shown at the end (empty: not finished); "
+           "a screened-out participant's is the protocol's eligibility.completion_code or starts MS-SO-"),
         _c("created_at", "datetime", "UTC", "when the participant joined"),
         _c("last_seen_at", "datetime", "UTC", "last activity seen by the server"),
         _c("trials_ended", "integer", "", "analysed (non-practice) trials that ended, any outcome"),
@@ -120,10 +127,15 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("human_start_speed_mps", "float", "m/s", "the human car's start speed"),
         _c("robot_start_speed_mps", "float", "m/s", "the robot car's start speed"),
         _c("planner_mode", "string", "", "the robot's planner (e.g. exact, paper)"),
+        _c("safety", "string", "", "the safety layer over the robot's planner: viable, one-step, or none (the "
+           "planner as published); empty for trials stored before the layer existed"),
         _c("world", "string", "", "the simulator the trial ran in: sumo or kinematic"),
         _c("outcome", "string", "", "completed (both cars left the road), collision, timeout (time cap reached) "
            "or aborted (the participant left or the server stopped); empty: never ended"),
-        _c("collision", "boolean", "", "the cars' footprints overlapped (the trial then ended)"),
+        _c("collision", "boolean", "", "the cars' footprints overlapped (the trial then ended; a failure for both "
+           "agents)"),
+        _c("collision_cause", "string", "", "who caused the collision: robot, human or both (the car whose own move "
+           "closed the last gap the other could not have escaped; docs/task_model.md); empty: no collision"),
         _c("human_success", "boolean", "", "the human car was in its goal lane when it reached the end of the road; "
            "empty for a trial aborted without its result"),
         _c("robot_success", "boolean", "", "the robot car was in its goal lane when it reached the end of the road; "
@@ -177,6 +189,10 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("planner_elapsed_ms", "float", "ms", "wall time of that planner call"),
         _c("planner_exact", "boolean", "", "the planner proved its choice optimal within the budget"),
         _c("planner_nodes", "integer", "", "search nodes the planner expanded in that call"),
+        _c("safety_override", "boolean", "", "the safety layer replaced the planner's optimum by a non-optimal "
+           "action in that step (empty: no layer ran)"),
+        _c("safety_rejected", "string", "", "robot actions the safety layer rejected in that step, joined by + "
+           "(empty: none, or no layer ran)"),
     ),
     "events": (
         _STUDY, _PID,
@@ -318,7 +334,7 @@ def _answers(labels: dict[str, dict[int, str]], q1: int | None, q2: int | None) 
 
 def _studies(conn: Connection, study_id: int | None) -> list:
     q = select(Study.id, Study.name, Study.status, Study.seed, Study.protocol_hash, Study.protocol_json,
-               Study.created_at).order_by(Study.id)
+               Study.created_at, Study.software_version, Study.software_commit).order_by(Study.id)
     if study_id is not None:
         q = q.where(Study.id == study_id)
     return list(conn.execute(q))
@@ -359,7 +375,8 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
             "human_start_lane": r.human_lane, "robot_start_lane": r.robot_lane,
             "human_goal_lane": r.robot_lane, "robot_goal_lane": r.human_lane,
             "human_start_speed_mps": r.human_speed_mps, "robot_start_speed_mps": r.robot_speed_mps,
-            "planner_mode": r.planner_mode, "world": r.world, "outcome": r.outcome, "collision": r.collision,
+            "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world, "outcome": r.outcome,
+            "collision": r.collision, "collision_cause": r.collision_cause,
             "human_success": r.human_success, "robot_success": r.robot_success,
             "human_merge_time_s": r.human_merge_time_s, "robot_merge_time_s": r.robot_merge_time_s,
             "human_reward": r.human_reward, "robot_reward": r.robot_reward, "duration_s": r.duration_s,
@@ -394,7 +411,8 @@ def _tick_rows(conn: Connection, where) -> Iterable[dict]:
             "keys": r.keys, "human_reward": r.human_reward, "robot_reward": r.robot_reward,
             "collision": r.collision, "world_collision": r.world_collision, "planner_value": r.planner_value,
             "planner_elapsed_ms": r.planner_elapsed_ms, "planner_exact": r.planner_exact,
-            "planner_nodes": r.planner_nodes,
+            "planner_nodes": r.planner_nodes, "safety_override": r.safety_override,
+            "safety_rejected": r.safety_rejected,
         }
 
 
@@ -409,13 +427,25 @@ def _event_rows(conn: Connection, where) -> Iterable[dict]:
 
 
 # --- codebook ----------------------------------------------------------------------------------
-def codebook_markdown(studies: list[tuple[int, str, str, Protocol]], files: list[str]) -> str:
-    """The codebook: conventions, each study's questions, then every column of every table."""
+def _software(version: str | None, commit: str | None) -> str:
+    if version is None and commit is None:
+        return "unrecorded code (made before the version was recorded)"
+    return f"merge-study {version or '(version unknown)'}" + (f", git commit `{commit}`" if commit else
+                                                              " (not run from a git checkout)")
+
+
+def codebook_markdown(studies: list[tuple[int, str, str, Protocol]], files: list[str], *,
+                      created_by: dict[int, tuple[str | None, str | None]] | None = None) -> str:
+    """The codebook: conventions, each study's questions, then every column of every table.
+
+    `created_by`: study id -> (software_version, software_commit) of the code that created it."""
+    created_by = created_by or {}
     out = io.StringIO()
     w = out.write
     w("# Codebook of the Merge Study export\n\n")
     w("Data of the double-lane-merge user study (Bansal et al., \"Collaborative Planning for Mixed-Autonomy "
-      "Lane Merging\", IROS 2018), exported by `merge-study export`.\n\n")
+      "Lane Merging\", IROS 2018), exported by `merge-study export` "
+      f"({_software(provenance.package_version(), provenance.git_commit())}).\n\n")
     w("## Format\n\n")
     w("- UTF-8 CSV, comma-separated, one header row. A missing value is an empty field.\n")
     w("- Booleans are `True` / `False` (pandas reads them as bool, R's read.csv as logical).\n")
@@ -432,7 +462,10 @@ def codebook_markdown(studies: list[tuple[int, str, str, Protocol]], files: list
         w("No study was exported.\n\n")
     for sid, name, phash, protocol in studies:
         w(f"### Study {sid}: {name}\n\n")
-        w(f"Protocol `protocol_study{sid}.json`, SHA-256 `{phash}`.\n\n")
+        w(f"Protocol `protocol_study{sid}.json`, SHA-256 `{phash}`.")
+        if sid in created_by:
+            w(f" Created by {_software(*created_by[sid])}.")
+        w("\n\n")
         for col, q in questions(protocol).items():
             opts = "; ".join(f"{o.value} = {o.label}" for o in q.options)
             w(f"- `{col}` (question id `{q.id}`): \"{q.text}\" Options (value = label): {opts}.\n")
@@ -490,7 +523,8 @@ def _export(db: Database, out: Path, study_id: int | None) -> dict[str, Path]:
             tables: dict[str, list] = {
                 "studies": [{"study_id": s.id, "name": s.name, "status": s.status, "seed": s.seed,
                              "protocol_hash": s.protocol_hash, "created_at": s.created_at,
-                             "participants": counts.get(s.id, 0)} for s in studies],
+                             "participants": counts.get(s.id, 0), "software_version": s.software_version,
+                             "software_commit": s.software_commit} for s in studies],
                 "participants": _participant_rows(conn, where),
                 "trials": _trial_rows(conn, where, labels),
                 "responses": _response_rows(conn, where, labels),
@@ -519,7 +553,8 @@ def _export(db: Database, out: Path, study_id: int | None) -> dict[str, Path]:
                 written[f"protocol_{s.id}"] = out / name
             files = sorted(p.name for p in written.values()) + ["codebook.md"]
             part("codebook.md").write_text(
-                codebook_markdown([(s.id, s.name, s.protocol_hash, protocols[s.id]) for s in studies], files),
+                codebook_markdown([(s.id, s.name, s.protocol_hash, protocols[s.id]) for s in studies], files,
+                                  created_by={s.id: (s.software_version, s.software_commit) for s in studies}),
                 encoding="utf-8")
             written["codebook"] = out / "codebook.md"
         except BaseException:

@@ -1,7 +1,8 @@
 """The participant's path through a study, as one state machine.
 
 consent -> demographics -> instructions -> trial -> questions -> (trial -> questions)... -> debrief
-(`declined` ends it for a participant who does not consent). The transitions below are the only way
+(`declined` ends it for a participant who does not consent; `screened_out` right after the
+demographics for one whose answers do not meet the protocol's [eligibility]). The transitions below are the only way
 the flow moves; the HTTP routes and the driving socket call them and nothing else changes `step`.
 Every function takes an open SQLAlchemy session and leaves committing to the caller, so each request
 is one transaction.
@@ -20,9 +21,9 @@ from server.db.models import Participant, Response, Trial, utcnow
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
 
-CONSENT, DEMOGRAPHICS, INSTRUCTIONS, TRIAL, QUESTIONS, DEBRIEF, DECLINED = (
-    "consent", "demographics", "instructions", "trial", "questions", "debrief", "declined")
-FINISHED = (DEBRIEF, DECLINED)
+CONSENT, DEMOGRAPHICS, INSTRUCTIONS, TRIAL, QUESTIONS, DEBRIEF, DECLINED, SCREENED_OUT = (
+    "consent", "demographics", "instructions", "trial", "questions", "debrief", "declined", "screened_out")
+FINISHED = (DEBRIEF, DECLINED, SCREENED_OUT)
 
 GENDERS: tuple[tuple[str, str], ...] = (
     ("female", "Female"), ("male", "Male"), ("non_binary", "Non-binary"),
@@ -84,7 +85,15 @@ def demographics(s: Session, p: Participant, *, gender: str, age: int, driving_l
         raise FlowError(422, "invalid", f"age must be between {AGE_MIN} and {AGE_MAX}")
     _touch(p)
     p.gender, p.age, p.driving_licence = gender, age, driving_licence
-    p.step = INSTRUCTIONS
+    proto = protocol_of(p)
+    unmet = proto.eligibility.unmet(age=age, driving_licence=driving_licence)
+    if unmet is None:
+        p.step = INSTRUCTIONS
+        return
+    # thanked and ends here: no trial is created, and the code tells a crowdsourcing site apart
+    p.step = SCREENED_OUT
+    p.completion_code = proto.eligibility.completion_code or _completion_code(SCREENED_OUT_PREFIX)
+    queries.log_event(s, p, "screened_out", unmet)
 
 
 def instructions_read(s: Session, p: Participant) -> None:
@@ -98,14 +107,14 @@ def current_spec(p: Participant) -> TrialSpec:
     return schedule(p)[p.current_trial_index]
 
 
-def begin_trial(s: Session, p: Participant, *, planner_mode: str, world: str) -> Trial:
+def begin_trial(s: Session, p: Participant, *, planner_mode: str, world: str, safety: str | None = None) -> Trial:
     """The row of the participant's current trial, created on its first start."""
     if p.step in FINISHED:
         raise FlowError(410, "finished", "this participant has finished the study", p.step)
     if p.step != TRIAL:
         raise FlowError(409, "wrong_step", f"not driving now: step is {p.step}", p.step)
     _touch(p)
-    return queries.start_trial(s, p, current_spec(p), planner_mode=planner_mode, world=world)
+    return queries.start_trial(s, p, current_spec(p), planner_mode=planner_mode, world=world, safety=safety)
 
 
 def trial_over(s: Session, p: Participant, trial_index: int, outcome: str) -> None:
@@ -158,9 +167,12 @@ def _advance(s: Session, p: Participant) -> None:
         queries.log_event(s, p, "completed")
 
 
-def _completion_code() -> str:
+COMPLETED_PREFIX, SCREENED_OUT_PREFIX = "MS-", "MS-SO-"
+
+
+def _completion_code(prefix: str = COMPLETED_PREFIX) -> str:
     alphabet = "ABCDEFGHJKLMNPQRSTUVWXYZ23456789"  # no 0/O, 1/I: read aloud and typed by people
-    return "MS-" + "".join(secrets.choice(alphabet) for _ in range(8))
+    return prefix + "".join(secrets.choice(alphabet) for _ in range(8))
 
 
 def abandon_open_trials(s: Session) -> int:
@@ -193,9 +205,9 @@ def state(p: Participant, render_markdown) -> dict:
         "practice": bool(sched[idx].practice) if idx < len(sched) else False,
         "analysed_done": analysed_done,
         "analysed_total": len(sched) - practice_n,
-        "text_html": None, "questions": None, "demographics": None, "completion": None,
+        "text_html": None, "questions": None, "demographics": None, "completion": None, "preview": None,
     }
-    texts = {CONSENT: "consent", INSTRUCTIONS: "instructions", DEBRIEF: "debrief"}
+    texts = {CONSENT: "consent", INSTRUCTIONS: "instructions", DEBRIEF: "debrief", SCREENED_OUT: "screened_out"}
     if p.step in texts:
         out["text_html"] = render_markdown(proto.text_content.get(texts[p.step], ""))
     if p.step == QUESTIONS:
@@ -203,14 +215,40 @@ def state(p: Participant, render_markdown) -> dict:
     if p.step == DEMOGRAPHICS:
         out["demographics"] = {"genders": [{"value": v, "label": lab} for v, lab in GENDERS],
                                "age_min": AGE_MIN, "age_max": AGE_MAX}
+    if p.step == INSTRUCTIONS:
+        out["preview"] = preview(proto)
     if p.step == DEBRIEF:
         out["completion"] = {"code": p.completion_code,
-                             "url": _completion_url(proto, p) or None}
+                             "url": _completion_url(proto.crowdsourcing.completion_url, p) or None}
+    if p.step == SCREENED_OUT:
+        out["completion"] = {"code": p.completion_code,
+                             "url": _completion_url(proto.eligibility.completion_url, p) or None}
     return out
 
 
-def _completion_url(proto: Protocol, p: Participant) -> str:
-    url = proto.crowdsourcing.completion_url
+def preview(proto: Protocol) -> dict:
+    """What the instructions' pictures show, drawn by the driving view's renderer: the road of the
+    practice drive and both cars at the start (the other car in the palette's first colour), the
+    other car signalling towards its goal lane, the participant's lane."""
+    w = proto.road.lane_width_m
+    human_lane, robot_lane = 0, 1
+
+    def car(lane: int) -> dict:
+        return {"y": 0.0, "x": (lane + 0.5) * w, "v": proto.start.human_speed_mps, "lane": lane}
+
+    return {
+        "road": {"length_m": proto.schedule.practice_condition.road_length_m, "lanes": proto.road.lanes,
+                 "lane_width_m": w},
+        "car": {"length_m": proto.car.length_m, "width_m": proto.car.width_m},
+        "human": {"colour": proto.start.human_colour, "goal_lane": robot_lane},
+        "robot": {"colour": proto.start.robot_palette[0], "goal_lane": human_lane},
+        "frame": {"type": "frame", "tick": 0, "t": 0.0, "human": car(human_lane), "robot": car(robot_lane),
+                  "robot_signal": "right",
+                  "distance_to_end_m": proto.schedule.practice_condition.road_length_m},
+    }
+
+
+def _completion_url(url: str, p: Participant) -> str:
     if not url:
         return ""
     return url.replace("{code}", p.completion_code or "")

@@ -94,8 +94,9 @@ def test_texts_the_upload_lacks_come_from_the_paper_and_are_named(logged_in):
     r = app.client.post("/api/admin/protocols/check", json={"toml": small_toml()}, headers=csrf)
     assert r.status_code == 200
     notes = r.json()["notes"]
-    assert len(notes) == 3 and all("the paper's" in n for n in notes)
+    assert len(notes) == 4 and all("the paper's" in n for n in notes)  # consent, instructions, debrief, screened_out
     assert r.json()["protocol"]["text_content"]["debrief"] == (PAPER_DIR / "debrief.md").read_text()
+    assert r.json()["protocol"]["text_content"]["screened_out"] == (PAPER_DIR / "screened_out.md").read_text()
 
 
 BAD_PROTOCOLS = [
@@ -195,8 +196,8 @@ def test_bad_link_requests_change_nothing(logged_in):
 # --- dashboard, trials, replay ----------------------------------------------------------------------
 @pytest.fixture
 def pilot(logged_in):
-    """A 2-trial study with: one participant done (3 trials, answered), one without a licence, one who
-    declined, one with an aborted trial, one link never opened."""
+    """A 2-trial study with: one participant done (3 trials, answered), one without a licence (screened
+    out), one who declined, one with an aborted trial, one link never opened."""
     app, csrf = logged_in
     st = _create(app.client, csrf, toml=small_toml(), open=True).json()
     made = app.client.post(f"/api/admin/studies/{st['id']}/links", json={"count": 5, "label": "p"}, headers=csrf)
@@ -209,7 +210,10 @@ def pilot(logged_in):
                                                             "response_time_s": 2.5})
         assert r.status_code == 200
     assert r.json()["step"] == "debrief"
-    reach_trial(app.client, unlicensed, licence=False)
+    app.client.post(f"/api/p/{unlicensed}/consent", json={"agree": True})
+    r = app.client.post(f"/api/p/{unlicensed}/demographics", json={"gender": "female", "age": 30,
+                                                                  "driving_licence": False})
+    assert r.json()["step"] == "screened_out"  # the paper's eligibility: a driving licence
     app.client.post(f"/api/p/{declined}/consent", json={"agree": False})
     reach_trial(app.client, dropped)
     aborted_id = drive(app.db, dropped, abort="not back within the grace period")
@@ -232,7 +236,8 @@ def test_the_dashboard_shows_progress_balance_and_exclusions(pilot):
     assert d["balance"]["chi_square"] == pytest.approx(sum(
         (c["completed"] + c["collision"] + c["timeout"] - 2 / 12) ** 2 / (2 / 12) for c in d["conditions"]))
     reasons = {(x["label"], x["kind"]): x for x in d["exclusions"]}
-    assert reasons[("p-002", "participant")]["reason"] == "no driving licence"
+    assert reasons[("p-002", "participant")]["reason"] == "screened out after the demographics: no driving licence"
+    assert by_label["p-002"]["status"] == "screened out" and d["screened_out"] == 1
     assert reasons[("p-003", "participant")]["reason"] == "declined consent"
     trial = reasons[("p-004", "trial")]
     assert trial["trial_id"] == aborted_id and trial["reason"] == "aborted: not back within the grace period"

@@ -160,7 +160,7 @@ def test_an_aborted_trial_skips_its_questions(app_db):
     client, db, lines = app_db
     token = _join(client, lines)
     client.post(f"/api/p/{token}/consent", json={"agree": True})
-    client.post(f"/api/p/{token}/demographics", json={"gender": "female", "age": 30, "driving_licence": False})
+    client.post(f"/api/p/{token}/demographics", json={"gender": "female", "age": 30, "driving_licence": True})
     client.post(f"/api/p/{token}/instructions", json={})
     _drive(db, token, outcome="aborted")
     st = client.get(f"/api/p/{token}/state").json()

@@ -24,7 +24,7 @@ def test_the_paper_protocol(protocol):
     assert q2.text == "Did the other car drive safely?"
     assert [o.label for o in q2.options] == ["No", "Safe enough", "Yes"]
     assert "considerate" in q1.help.lower()
-    assert set(protocol.text_content) == {"consent", "instructions", "debrief"}
+    assert set(protocol.text_content) == {"consent", "instructions", "debrief", "screened_out"}
     assert all(len(t) > 100 for t in protocol.text_content.values())
 
 

@@ -19,7 +19,7 @@ router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRout
 _STEP_STATUS = {
     "consent": "reading consent", "demographics": "demographics", "instructions": "reading instructions",
     "trial": "ready to drive", "questions": "answering questions", flow.DEBRIEF: "completed", "done": "completed",
-    flow.DECLINED: "declined consent",
+    flow.DECLINED: "declined consent", flow.SCREENED_OUT: "screened out",
 }
 
 
@@ -87,10 +87,14 @@ def dashboard(study_id: int, admin: CurrentAdmin, request: Request,
                       for c in queries.condition_counts(s, study, include_simulated=include_simulated)]
         exclusions: list[ExclusionRow] = []
         rules = protocol.exclusions
+        screened = {e.participant_id: e.detail for e in s.scalars(
+            select(Event).join(Participant).where(Participant.study_id == study.id, Event.kind == "screened_out"))}
         for p in people.values():
             reason = None
             if p.step == flow.DECLINED:
                 reason = "declined consent"
+            elif p.step == flow.SCREENED_OUT:
+                reason = f"screened out after the demographics: {screened.get(p.id) or 'not eligible'}"
             elif rules.require_driving_licence and p.driving_licence is False:
                 reason = "no driving licence"
             elif p.simulated and not rules.include_simulated:
@@ -108,4 +112,5 @@ def dashboard(study_id: int, admin: CurrentAdmin, request: Request,
                                            trial_index=index, reason=f"aborted: {reasons[tid]}"))
         return DashboardOut(study=study_out(s, study, request, live_participant_ids(request)),
                             participants=participants, conditions=conditions, balance=_balance(conditions),
-                            exclusions=exclusions)
+                            exclusions=exclusions,
+                            screened_out=sum(p.step == flow.SCREENED_OUT for p in people.values()))

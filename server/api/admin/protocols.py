@@ -17,7 +17,7 @@ from pydantic import ValidationError
 
 from server.db.queries import ANSWER_COLUMNS
 from study_protocol import DEFAULT_PROTOCOL_PATH, ProtocolError, load_protocol
-from study_protocol.loader import protocol_hash
+from study_protocol.loader import protocol_hash, uses_screen_out
 from study_protocol.schema import Protocol
 
 PROTOCOLS_DIR = DEFAULT_PROTOCOL_PATH.parent.parent
@@ -69,6 +69,12 @@ def _check_crowdsourcing(protocol: Protocol) -> None:
                               "URL (it may contain {code})")
     if len(c.completion_code) > 64 or any(ch.isspace() for ch in c.completion_code):
         raise ProtocolProblem("crowdsourcing.completion_code: at most 64 characters, no spaces")
+    e = protocol.eligibility
+    if e.completion_url and not re.fullmatch(r"https?://\S+", e.completion_url):
+        raise ProtocolProblem(f"eligibility.completion_url: {e.completion_url!r} must be empty or an http(s):// "
+                              "URL (it may contain {code})")
+    if len(e.completion_code) > 64 or any(ch.isspace() for ch in e.completion_code):
+        raise ProtocolProblem("eligibility.completion_code: at most 64 characters, no spaces")
 
 
 def load_shipped(name: str) -> LoadedProtocol:
@@ -100,7 +106,8 @@ def load_uploaded(toml_text: str, texts: dict[str, str], file_name: str = "proto
     defaults = DEFAULT_PROTOCOL_PATH.parent
     with tempfile.TemporaryDirectory(prefix="merge-study-protocol-") as tmp:
         folder = Path(tmp)
-        for key in TEXT_KEYS:
+        keys = TEXT_KEYS + (("screened_out",) if uses_screen_out(raw) else ())
+        for key in keys:
             name = named.get(key, f"{key}.md")
             if not isinstance(name, str):
                 continue  # the schema names the wrong type
@@ -112,7 +119,7 @@ def load_uploaded(toml_text: str, texts: dict[str, str], file_name: str = "proto
             else:
                 (folder / name).write_text((defaults / f"{key}.md").read_text(encoding="utf-8"), encoding="utf-8")
                 notes.append(f"texts.{key}: {name} was not uploaded; the paper's {key} text is used")
-        unused = sorted(set(texts) - {named.get(k, f"{k}.md") for k in TEXT_KEYS})
+        unused = sorted(set(texts) - {named.get(k, f"{k}.md") for k in keys})
         if unused:
             notes.append(f"not named by the protocol, so not used: {', '.join(unused)}")
         (folder / "protocol.toml").write_text(toml_text, encoding="utf-8")

@@ -133,7 +133,7 @@ class ParticipantRow(BaseModel):
     label: str | None
     external_id: str | None
     simulated: bool
-    status: str = Field(description="driving now / answering / ... / completed / declined")
+    status: str = Field(description="driving now / answering / ... / completed / declined / screened out")
     step: str
     trial_index: int
     trials_total: int
@@ -182,6 +182,8 @@ class DashboardOut(BaseModel):
     conditions: list[ConditionRow]
     balance: BalanceOut
     exclusions: list[ExclusionRow]
+    screened_out: int = Field(description="participants screened out by the protocol's [eligibility] "
+                              "after the demographics (they never drive)")
 
 
 # --- live -------------------------------------------------------------------------------------------
