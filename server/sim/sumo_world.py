@@ -11,14 +11,23 @@ libsumo holds one simulation per process, so at most one SumoWorld may be open i
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import os
-
-import libsumo
 
 from server.sim.model import Action, CarState, TaskModel
 from server.sim.network import EDGE_ID, network_file
 from server.sim.world import AGENTS, HUMAN, ROBOT, World, WorldState
 from study_protocol.schema import Protocol
+
+# libsumo bundles its own libarrow and, on import, prints to stdout a warning when the installed pyarrow
+# is another version. No process that loads libsumo imports pyarrow (tests/runtime/test_pyarrow_isolation.py),
+# so the two never meet; the warning goes to the log instead of into a command's output (simulate's JSON).
+with contextlib.redirect_stdout(io.StringIO()) as _import_output:
+    import libsumo
+if _import_output.getvalue().strip():
+    logging.getLogger("merge_study.sumo").info("libsumo on import: %s", " ".join(_import_output.getvalue().split()))
 
 _SUBSCRIBED = (libsumo.VAR_POSITION, libsumo.VAR_SPEED, libsumo.VAR_LANE_INDEX)
 _open_in_process: int | None = None  # pid of the process whose SumoWorld is open
