@@ -4,14 +4,24 @@ generator, `act(obs)` gives the action for the current tick. The same objects dr
 the virtual study, in the session bot (which rebuilds observations from the server's frames) and in
 `merge-study simulate`.
 
-Every model has two imperfections, both parameters (on the command line of `bot` and
-`virtual-study`):
+Every model has two imperfections and a reflex, all parameters (on the command line of `bot`,
+`virtual-study` and `simulate`):
 - `delay_s` (default 0.3 s): the reaction delay. The model decides on the observation it had
   `delay_s` ago, rounded to whole simulation steps (half up: 0.3 s at dt = 0.2 s is 2 steps); until
   it has seen that many, on its first observation.
 - `noise` (default 0): the probability that, at a tick, the decided action is replaced by an action
   drawn uniformly from those allowed at the current state. Noise has its own random stream, so the
   same seed gives the same decisions with and without it.
+- `reflex` (default off here, on in the session bot and the virtual study: see `HumanSpec`) and
+  `reflex_ttc_s` (default 1 s): brake or steer away when a collision is imminent. On the same
+  delayed observation as the model (and the one a step before it, from which it reads the other
+  car's longitudinal and lateral speed), it predicts the time to contact: its own car holding the
+  model's action, by the task model's dynamics, against the other car's footprint moving on at the
+  speeds it saw. If the footprints would touch within `reflex_ttc_s`, it takes whichever of braking
+  (`decelerate`) and the turn away from the other car (both turns when level) keeps them apart
+  longest over twice that time, ties in that order; the model's own action stays when neither does
+  better. Without a car in sight, or with contact further off, the model's action stands. Noise
+  applies after the reflex. With the reflex off, `keep` is the participant who holds still.
 Ties between equally good actions are broken by a fixed preference (stay, the turn toward the goal
 lane, accelerate, decelerate, the turn away from it): a person does not touch the pedals without a
 reason. The models:
@@ -58,6 +68,7 @@ from server.sim.trial import Observation
 from study_protocol.schema import Protocol
 
 DEFAULT_DELAY_S = 0.3  # [s]
+DEFAULT_REFLEX_TTC_S = 1.0  # [s] time to contact below which the reflex acts
 
 
 @cache
@@ -92,18 +103,26 @@ def on_road(model: TaskModel, car: CarState) -> CarState:
 
 
 class HumanDriver(Controller):
-    """A driver model: `decide` on the delayed observation, then noise on the decided action."""
+    """A driver model: `decide` on the delayed observation, the reflex on the same observation, then
+    noise on the decided action."""
 
     name = "human"
 
-    def __init__(self, model: TaskModel, *, delay_s: float = DEFAULT_DELAY_S, noise: float = 0.0):
+    def __init__(self, model: TaskModel, *, delay_s: float = DEFAULT_DELAY_S, noise: float = 0.0,
+                 reflex: bool = False, reflex_ttc_s: float = DEFAULT_REFLEX_TTC_S):
         if not (math.isfinite(delay_s) and delay_s >= 0):
             raise ValueError(f"delay_s {delay_s!r} must be a non-negative number of seconds")
         if not 0.0 <= noise <= 1.0:
             raise ValueError(f"noise {noise!r} must be a probability in [0, 1]")
+        if not isinstance(reflex, bool):
+            raise ValueError(f"reflex {reflex!r} must be true or false")
+        if not (math.isfinite(reflex_ttc_s) and reflex_ttc_s > 0):
+            raise ValueError(f"reflex_ttc_s {reflex_ttc_s!r} must be a positive number of seconds")
         self.model = model
         self.delay_s = float(delay_s)
         self.noise = float(noise)
+        self.reflex = reflex
+        self.reflex_ttc_s = float(reflex_ttc_s)
         self.delay_ticks = delay_steps(self.delay_s, model.dt)
         self.reset(0)
 
@@ -111,12 +130,21 @@ class HumanDriver(Controller):
         decide_seq, noise_seq = np.random.SeedSequence(int(seed)).spawn(2)
         self.rng = np.random.default_rng(decide_seq)
         self._noise_rng = np.random.default_rng(noise_seq)
-        self._seen: deque[Observation] = deque(maxlen=self.delay_ticks + 1)
+        # the delayed observation and the one before it (the reflex reads speeds from the two)
+        self._seen: deque[Observation] = deque(maxlen=self.delay_ticks + 2)
         self.memory: dict = {}
 
     def act(self, obs: Observation) -> Decision:
         self._seen.append(obs)
-        action, info = self.decide(self._seen[0])
+        i = max(len(self._seen) - 1 - self.delay_ticks, 0)
+        seen = self._seen[i]
+        action, info = self.decide(seen)
+        if self.reflex:
+            reaction = reflex_action(self.model, seen, self._seen[i - 1] if i > 0 else None, action,
+                                     self.reflex_ttc_s)
+            if reaction is not None:
+                action, ttc = reaction
+                info = {**(info or {}), "reflex": action.label, "ttc_s": ttc}
         if self.noise > 0.0 and self._noise_rng.random() < self.noise:
             allowed = self.model.allowed(obs.me)
             action = allowed[int(self._noise_rng.integers(len(allowed)))]
@@ -132,13 +160,79 @@ class HumanDriver(Controller):
         return {name: getattr(self, name) for name in parameter_names(type(self))}
 
 
+def other_velocity(model: TaskModel, obs: Observation, before: Observation | None) -> tuple[float, float]:
+    """The other car's longitudinal and lateral speed [m/s] as seen from two successive observations
+    (from one: its speed, no lateral motion)."""
+    o = obs.other
+    if before is None or before.other is None or obs.t <= before.t:
+        return o.v, 0.0
+    dt = obs.t - before.t
+    return (o.y - before.other.y) / dt, (o.x - before.other.x) / dt
+
+
+def margin(model: TaskModel, a: CarState, b: CarState) -> float:
+    """How far [m] the two footprints are apart along the axis that separates them most; below 0
+    they overlap (as `TaskModel.collide` counts it)."""
+    return max(abs(a.y - b.y) - model.car_length, abs(a.x - b.x) - model.car_width)
+
+
+def time_to_contact(model: TaskModel, me: CarState, action: Action, other: CarState, other_vy: float,
+                    other_vx: float, horizon_s: float) -> float:
+    """When [s] the two footprints first touch, this car holding `action` (the task model's dynamics;
+    an action not allowed is `stay`, as a trial replaces it) and the other moving on at
+    (other_vy, other_vx) within the road; interpolated linearly between simulation steps. inf when
+    they do not touch within `horizon_s`."""
+    gap = margin(model, me, other)
+    if gap < 0:
+        return 0.0
+    oy, ox = other.y, other.x
+    for k in range(1, int(math.floor(horizon_s / model.dt + 1e-9)) + 1):
+        me = model.step(me, action if model.is_allowed(me, action) else Action.STAY)
+        oy += other_vy * model.dt
+        ox = min(max(ox + other_vx * model.dt, model.x_min), model.x_max)
+        new_gap = margin(model, me, CarState(oy, ox, other.v))
+        if new_gap < 0:
+            return (k - 1 + gap / (gap - new_gap)) * model.dt
+        gap = new_gap
+    return math.inf
+
+
+def reflex_action(model: TaskModel, obs: Observation, before: Observation | None, action: Action,
+                  ttc_s: float) -> tuple[Action, float] | None:
+    """The reflex (see the module docstring): the action that replaces `action` with the time to
+    contact it leaves [s] (inf: none within twice `ttc_s`), or None when contact is not imminent or
+    no reflex does better."""
+    if obs.other is None:
+        return None
+    me = on_road(model, obs.me)
+    vy, vx = other_velocity(model, obs, before)
+    now = time_to_contact(model, me, action, obs.other, vy, vx, ttc_s)
+    if now > ttc_s + 1e-9:
+        return None
+    if obs.other.x > me.x:
+        away = (Action.RIGHT,)
+    elif obs.other.x < me.x:
+        away = (Action.LEFT,)
+    else:
+        away = (Action.RIGHT, Action.LEFT)
+    look = 2 * ttc_s
+    best, best_ttc = action, time_to_contact(model, me, action, obs.other, vy, vx, look)
+    for candidate in (Action.DECELERATE, *away):
+        if candidate == action or not model.is_allowed(me, candidate):
+            continue
+        t = time_to_contact(model, me, candidate, obs.other, vy, vx, look)
+        if t > best_ttc + 1e-9:
+            best, best_ttc = candidate, t
+    return None if best == action else (best, best_ttc)
+
+
 class KeepDriver(HumanDriver):
     """Keeps its lane and speed."""
 
     name = "keep"
 
-    def __init__(self, model: TaskModel | None = None, *, delay_s: float = DEFAULT_DELAY_S, noise: float = 0.0):
-        super().__init__(model or TaskModel.from_protocol(_paper_protocol()), delay_s=delay_s, noise=noise)
+    def __init__(self, model: TaskModel | None = None, **common):
+        super().__init__(model or TaskModel.from_protocol(_paper_protocol()), **common)
 
     def decide(self, obs: Observation) -> tuple[Action, dict | None]:
         return Action.STAY, None
@@ -156,8 +250,8 @@ class MergeDriver(HumanDriver):
 
     name = "merge"
 
-    def __init__(self, model: TaskModel, *, delay_s: float = 0.0, noise: float = 0.0):
-        super().__init__(model, delay_s=delay_s, noise=noise)
+    def __init__(self, model: TaskModel, *, delay_s: float = 0.0, **common):
+        super().__init__(model, delay_s=delay_s, **common)
 
     def decide(self, obs: Observation) -> tuple[Action, dict | None]:
         step = min(obs.me.v, self.model.v_lat) * self.model.dt
@@ -170,15 +264,14 @@ class CollaborativeDriver(HumanDriver):
 
     name = "collaborative"
 
-    def __init__(self, protocol: Protocol, *, selfishness: float = 0.5, delay_s: float = DEFAULT_DELAY_S,
-                 noise: float = 0.0):
+    def __init__(self, protocol: Protocol, *, selfishness: float = 0.5, **common):
         from server.planning import PlannerParams
 
         if not 0.0 <= selfishness <= 1.0:
             raise ValueError(f"selfishness {selfishness!r} must be in [0, 1]")
         self.selfishness = float(selfishness)
         self.planner = PlannerParams.from_protocol(protocol)
-        super().__init__(self.planner.model, delay_s=delay_s, noise=noise)
+        super().__init__(self.planner.model, **common)
 
     def decide(self, obs: Observation) -> tuple[Action, dict | None]:
         from server.planning import plan
@@ -221,13 +314,12 @@ class SelfishDriver(HumanDriver):
 
     name = "selfish"
 
-    def __init__(self, protocol: Protocol, *, horizon: int | None = None, delay_s: float = DEFAULT_DELAY_S,
-                 noise: float = 0.0):
+    def __init__(self, protocol: Protocol, *, horizon: int | None = None, **common):
         self.horizon = int(protocol.planner.horizon_steps if horizon is None else horizon)
         if self.horizon < 1:
             raise ValueError(f"horizon {horizon!r} must be at least 1 planner step")
         self.tie_tolerance = protocol.planner.tie_tolerance
-        super().__init__(TaskModel.from_protocol(protocol), delay_s=delay_s, noise=noise)
+        super().__init__(TaskModel.from_protocol(protocol), **common)
 
     def decide(self, obs: Observation) -> tuple[Action, dict | None]:
         m = self.model
@@ -244,13 +336,12 @@ class GapDriver(HumanDriver):
     name = "gap"
 
     def __init__(self, model: TaskModel, *, min_gap_m: float = 8.0, signal_s: float = 1.0,
-                 min_speed_mps: float = 5.0, centre_tolerance_m: float | None = None,
-                 delay_s: float = DEFAULT_DELAY_S, noise: float = 0.0):
+                 min_speed_mps: float = 5.0, centre_tolerance_m: float | None = None, **common):
         for name, value in (("min_gap_m", min_gap_m), ("signal_s", signal_s), ("min_speed_mps", min_speed_mps)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} {value!r} must be a non-negative number")
         self.min_gap_m, self.signal_s, self.min_speed_mps = float(min_gap_m), float(signal_s), float(min_speed_mps)
-        super().__init__(model, delay_s=delay_s, noise=noise)
+        super().__init__(model, **common)
         if centre_tolerance_m is None:
             # wider than the lateral travel during the delay plus one step: settles without oscillating
             centre_tolerance_m = (self.delay_ticks + 1) * model.v_lat * model.dt / 2 + 0.05
@@ -304,9 +395,15 @@ _NEEDS_PROTOCOL = (CollaborativeDriver, SelfishDriver)
 
 
 def parameter_names(cls: type[HumanDriver]) -> tuple[str, ...]:
-    """The keyword parameters a driver class takes (its model parameters)."""
-    return tuple(name for name, p in inspect.signature(cls.__init__).parameters.items()
-                 if p.kind == inspect.Parameter.KEYWORD_ONLY)
+    """The keyword parameters a driver class takes (its model parameters): its own, then those of
+    every model (delay, noise, reflex) that it passes on to HumanDriver."""
+    names: list[str] = []
+    for c in (cls, HumanDriver):
+        params = inspect.signature(c.__init__).parameters.values()
+        names += [p.name for p in params if p.kind == inspect.Parameter.KEYWORD_ONLY and p.name not in names]
+        if not any(p.kind == inspect.Parameter.VAR_KEYWORD for p in params):
+            break
+    return tuple(names)
 
 
 def parameters_of(name: str) -> tuple[str, ...]:

@@ -55,10 +55,15 @@ class VirtualStudyError(ValueError):
 
 @dataclass(frozen=True)
 class HumanSpec:
-    """A driver model and its parameters (None: the model's default)."""
+    """A driver model and its parameters (None: the model's default). A simulated participant
+    reacts as a driver does: the reflex is on unless `params` turns it off (`reflex=False`)."""
 
     model: str
     params: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.params.get("reflex") is None:
+            object.__setattr__(self, "params", {**self.params, "reflex": True})
 
     def make(self, protocol: Protocol) -> HumanDriver:
         return make_driver(self.model, protocol, **self.params)
@@ -208,7 +213,8 @@ class _Worker:
                 if p.step != flow.TRIAL:
                     break
                 spec = flow.current_spec(p)
-                trial_id = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world_kind).id
+                trial_id = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world_kind,
+                                            safety=protocol.planner.safety).id
             robot = make_robot(protocol, spec.alpha)
             result, ticks = play_trial(protocol, model, spec, world, driver, robot)
             with self.db.session() as s:

@@ -268,7 +268,8 @@ def test_make_driver_builds_every_model_and_refuses_unknown_parameters(protocol,
     assert make_driver("collaborative", model).act(_obs(CarState(0.0, 2.0, 15.0), None)).action == Action.LEFT
     assert make_driver("gap", protocol, min_gap_m=12.0, delay_s=0.0).params() == {
         "min_gap_m": 12.0, "signal_s": 1.0, "min_speed_mps": 5.0,
-        "centre_tolerance_m": pytest.approx(model.v_lat * model.dt / 2 + 0.05), "delay_s": 0.0, "noise": 0.0}
+        "centre_tolerance_m": pytest.approx(model.v_lat * model.dt / 2 + 0.05), "delay_s": 0.0, "noise": 0.0,
+        "reflex": False, "reflex_ttc_s": 1.0}
     with pytest.raises(ValueError, match="no parameter min_gap_m"):
         make_driver("keep", protocol, min_gap_m=3.0)
     with pytest.raises(ValueError, match="unknown human model"):
