@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import sqlalchemy as sa  # noqa: F401
-from alembic import op  # noqa: F401
+import sqlalchemy as sa
+from alembic import op
 
 revision: str = "0002"
 down_revision: str | Sequence[str] | None = "0001"
@@ -19,8 +19,21 @@ depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
-    pass
+    with op.batch_alter_table("trials") as batch:
+        batch.add_column(sa.Column("safety", sa.String(length=16), nullable=True))
+        batch.add_column(sa.Column("collision_cause", sa.String(length=8), nullable=True))
+        batch.create_check_constraint(
+            op.f("ck_trials_collision_cause"), "collision_cause IS NULL OR collision_cause IN ('robot', 'human', 'both')")
+    with op.batch_alter_table("ticks") as batch:
+        batch.add_column(sa.Column("safety_override", sa.Boolean(), nullable=True))
+        batch.add_column(sa.Column("safety_rejected", sa.String(length=64), nullable=True))
 
 
 def downgrade() -> None:
-    pass
+    with op.batch_alter_table("ticks") as batch:
+        batch.drop_column("safety_rejected")
+        batch.drop_column("safety_override")
+    with op.batch_alter_table("trials") as batch:
+        batch.drop_constraint(op.f("ck_trials_collision_cause"), type_="check")
+        batch.drop_column("collision_cause")
+        batch.drop_column("safety")

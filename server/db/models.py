@@ -39,6 +39,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from server import provenance
+from server.sim.attribution import CAUSES
 from server.sim.trial import OUTCOMES
 
 STUDY_STATUSES: tuple[str, ...] = ("open", "paused", "closed")
@@ -108,6 +110,9 @@ class Study(Base):
     status: Mapped[str] = mapped_column(String(16), default="open")
     study_link_token: Mapped[str] = mapped_column(String(64), unique=True, default=lambda: secrets.token_urlsafe(16))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # The code that created the study (server/provenance.py); NULL for studies made before it was recorded.
+    software_version: Mapped[str | None] = mapped_column(String(64), default=lambda: provenance.package_version())
+    software_commit: Mapped[str | None] = mapped_column(String(64), default=lambda: provenance.git_commit())
 
     participants: Mapped[list[Participant]] = relationship(back_populates="study", order_by="Participant.id")
 
@@ -154,6 +159,7 @@ class Trial(Base):
         UniqueConstraint("participant_id", "index"),
         CheckConstraint(_in("world", WORLDS), name="world"),
         CheckConstraint("outcome IS NULL OR " + _in("outcome", OUTCOMES), name="outcome"),
+        CheckConstraint("collision_cause IS NULL OR " + _in("collision_cause", CAUSES), name="collision_cause"),
         CheckConstraint('"index" >= 0', name="index"),
     )
 
@@ -170,9 +176,11 @@ class Trial(Base):
     human_speed_mps: Mapped[float] = mapped_column(Double)  # start speed
     robot_speed_mps: Mapped[float] = mapped_column(Double)
     planner_mode: Mapped[str] = mapped_column(String(32))
+    safety: Mapped[str | None] = mapped_column(String(16))  # the safety layer that ran (NULL: before it existed)
     world: Mapped[str] = mapped_column(String(16))
     outcome: Mapped[str | None] = mapped_column(String(16))  # NULL until the trial ended
     collision: Mapped[bool | None] = mapped_column(Boolean)
+    collision_cause: Mapped[str | None] = mapped_column(String(8))  # robot / human / both (server/sim/attribution.py)
     human_success: Mapped[bool | None] = mapped_column(Boolean)
     robot_success: Mapped[bool | None] = mapped_column(Boolean)
     human_merge_time_s: Mapped[float | None] = mapped_column(Double)
@@ -220,6 +228,8 @@ class Tick(Base):
     planner_elapsed_ms: Mapped[float | None] = mapped_column(Double)  # [ms]
     planner_exact: Mapped[bool | None] = mapped_column(Boolean)
     planner_nodes: Mapped[int | None] = mapped_column(BigInteger)
+    safety_override: Mapped[bool | None] = mapped_column(Boolean)  # the layer chose a non-optimal action
+    safety_rejected: Mapped[str | None] = mapped_column(String(64))  # actions the layer rejected, e.g. "left+stay"
 
 
 class Response(Base):

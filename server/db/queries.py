@@ -247,7 +247,7 @@ def schedule_of(participant: Participant) -> list[TrialSpec]:
 
 # --- trials ------------------------------------------------------------------------------------
 def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planner_mode: str,
-                world: str) -> Trial:
+                world: str, safety: str | None = None) -> Trial:
     """The trial row of ``spec`` for this participant, created on the first call."""
     if world not in WORLDS:
         raise ValueError(f"world {world!r} is not one of {', '.join(WORLDS)}")
@@ -262,7 +262,7 @@ def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planne
             road_length_m=float(spec.road_length_m), alpha=float(spec.alpha), seed=int(spec.seed),
             robot_colour=spec.robot_colour, human_lane=int(spec.human_lane), robot_lane=int(spec.robot_lane),
             human_speed_mps=float(spec.human_speed_mps), robot_speed_mps=float(spec.robot_speed_mps),
-            planner_mode=planner_mode, world=world, started_at=utcnow(),
+            planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(),
         ).on_conflict_do_nothing(index_elements=["participant_id", "index"])
     )
     return s.scalars(select(Trial).where(where)).one()
@@ -295,7 +295,9 @@ def tick_row(trial_id: int, tick: SimTick) -> dict:
     row.update(keys=tick.keys or "", collision=bool(tick.collision), world_collision=bool(tick.world_collision),
                planner_value=_opt_float(planner.get("value")),
                planner_elapsed_ms=_opt_float(planner.get("elapsed_ms")),
-               planner_exact=_opt_bool(planner.get("exact")), planner_nodes=_opt_int(planner.get("nodes")))
+               planner_exact=_opt_bool(planner.get("exact")), planner_nodes=_opt_int(planner.get("nodes")),
+               safety_override=_opt_bool(planner.get("safety_override")),
+               safety_rejected=planner.get("safety_rejected"))
     return row
 
 
@@ -318,6 +320,7 @@ def finish_trial(s: Session, trial_id: int, result: TrialResult | None, *, outco
     if result is not None:
         values = dict(
             collision=bool(result.collision), duration_s=float(result.duration_s),
+            collision_cause=result.collision_cause,
             human_success=bool(result.human.success), robot_success=bool(result.robot.success),
             human_merge_time_s=_opt_float(result.human.merge_time_s),
             robot_merge_time_s=_opt_float(result.robot.merge_time_s),

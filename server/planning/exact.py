@@ -83,7 +83,10 @@ class _Completer:
         return value.reshape(n, -1).max(axis=1), (~col.any(axis=3)).reshape(n, -1).any(axis=1)
 
 
-def search(model: TaskModel, th: CarTree, tr: CarTree, alpha: float, tie_tolerance: float) -> ExactOutcome:
+def search(model: TaskModel, th: CarTree, tr: CarTree, alpha: float, tie_tolerance: float,
+           first_mask: np.ndarray | None = None) -> ExactOutcome:
+    """`first_mask` (N_ACTIONS bools) restricts the first robot action (the safety layer's safe set):
+    the optimum and the optimal first actions are then those of the restricted problem."""
     horizon = th.horizon
     wr, wh = alpha, 1.0 - alpha
     complete = _Completer(model, th, tr, alpha)
@@ -109,9 +112,11 @@ def search(model: TaskModel, th: CarTree, tr: CarTree, alpha: float, tie_toleran
     g = np.zeros(1)
     a0 = np.full(1, -1, dtype=np.int64)
     h0 = np.full(1, -1, dtype=np.int64)
-    root_value, _ = complete(0, h, r)
-    best = float(root_value[0])
-    nodes += complete.pairs
+    if first_mask is None:
+        root_value, _ = complete(0, h, r)
+        best = float(root_value[0])
+        nodes += complete.pairs
+    # else: the root's greedy completions may start with an excluded action; they bound nothing here
 
     for k in range(horizon):
         nh, nr = th.levels[k + 1], tr.levels[k + 1]
@@ -119,6 +124,8 @@ def search(model: TaskModel, th: CarTree, tr: CarTree, alpha: float, tie_toleran
         pair_h = th.children(k, h)[:, :, None]  # (node, human action, 1)
         pair_r = tr.children(k, r)[:, None, :]  # (node, 1, robot action)
         valid = (pair_h >= 0) & (pair_r >= 0)
+        if k == 0 and first_mask is not None:
+            valid &= np.asarray(first_mask, dtype=bool)[None, None, :]
         parent, _, _ = np.nonzero(valid)
         ch = np.broadcast_to(pair_h, valid.shape)[valid]
         cr = np.broadcast_to(pair_r, valid.shape)[valid]

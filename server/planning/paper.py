@@ -56,7 +56,8 @@ class _Lists:
 
 
 def search(model: TaskModel, th: CarTree, tr: CarTree, alpha: float, tie_tolerance: float,
-           deadline: float | None) -> PaperOutcome:
+           deadline: float | None, first_mask: np.ndarray | None = None) -> PaperOutcome:
+    """`first_mask` (N_ACTIONS bools) restricts the first robot action (the safety layer's safe set)."""
     horizon = th.horizon
     length, width, crash = model.car_length, model.car_width, model.collision_reward
     r_max = model.gamma + (1.0 - model.gamma)  # lane reward at the centre of the goal lane
@@ -92,7 +93,7 @@ def search(model: TaskModel, th: CarTree, tr: CarTree, alpha: float, tie_toleran
                 continue
             hb = hbox[hc]
             for ur, rc in enumerate(R.children[t][r]):
-                if rc < 0:
+                if rc < 0 or (t == 0 and first_mask is not None and not first_mask[ur]):
                     continue
                 rb = rbox[rc]
                 collided = False

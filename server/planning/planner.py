@@ -1,7 +1,7 @@
 """`plan`: one call of the collaborative planner, in either mode, with its report.
 
 The planner maximises R_J = alpha * R_R + (1 - alpha) * R_H over joint (human, robot) plans under
-the task model (shared/TASK_MODEL.md) and returns the first robot action of an optimal plan.
+the task model (docs/task_model.md) and returns the first robot action of an optimal plan.
 
 Planning for the human instead (a collaborative human driver model): the function is symmetric in
 the two cars except that it returns the first action of the car passed as `robot` and weights that
@@ -95,13 +95,16 @@ def _choose(optimal: tuple[Action, ...], tie_breaking: str, rng: np.random.Gener
 
 def plan(protocol_or_params: Protocol | PlannerParams, human: CarState | None, robot: CarState,
          human_goal: int, robot_goal: int, alpha: float, horizon: int | None = None, mode: str = "exact",
-         rng: np.random.Generator | None = None, budget_s: float | None = None) -> PlanResult:
+         rng: np.random.Generator | None = None, budget_s: float | None = None,
+         first_mask: np.ndarray | None = None) -> PlanResult:
     """Plan the robot's next action from this state.
 
     `human` is None once the human has left the road: the robot then plans alone, maximising its own
     reward (the value reported is R_J = alpha * R_R). `rng` breaks ties between optimal first robot
     actions (None: the first in action order). `budget_s` limits `paper` mode (None: no budget,
-    the search runs to its end); `exact` mode always runs to its end.
+    the search runs to its end); `exact` mode always runs to its end. `first_mask` (N_ACTIONS bools)
+    restricts the first robot action (the safety layer's safe set, server/planning/safety.py); the
+    optimum and the optimal first actions are then those of the restricted problem.
     """
     params = _params(protocol_or_params)
     if mode not in MODES:
@@ -121,23 +124,28 @@ def plan(protocol_or_params: Protocol | PlannerParams, human: CarState | None, r
     if human is None:
         tr = CarTree(model, robot, robot_goal, n)
         values, nodes = exact.search_alone(tr)
+        if first_mask is not None:
+            values = np.where(np.asarray(first_mask, dtype=bool), values, -np.inf)
         best = float(values.max())
-        optimal = tuple(Action(a) for a in np.nonzero(values >= best - tol)[0])
+        optimal = tuple(Action(a) for a in np.nonzero((values >= best - tol) & np.isfinite(values))[0])
         chosen = _choose(optimal, params.tie_breaking, rng)
         return PlanResult(robot_action=chosen, human_action=Action.STAY, value=alpha * best,
                           optimal_robot_actions=optimal, exact=True, nodes=int(nodes),
                           elapsed_ms=(time.perf_counter() - start) * 1e3)
     th, tr = CarTree.pair(model, human, human_goal, robot, robot_goal, n)
     if mode == "exact":
-        out = exact.search(model, th, tr, alpha, tol)
+        out = exact.search(model, th, tr, alpha, tol, first_mask)
         proven = True
     else:
         deadline = None if budget_s is None else start + budget_s
-        out = paper.search(model, th, tr, alpha, tol, deadline)
+        out = paper.search(model, th, tr, alpha, tol, deadline, first_mask)
         proven = out.proven
     values = out.action_values
-    optimal = tuple(Action(a) for a in np.nonzero(values >= out.value - tol)[0])
+    optimal = tuple(Action(a) for a in np.nonzero((values >= out.value - tol) & np.isfinite(values))[0])
+    if not optimal and first_mask is not None:  # only with a first_mask: no plan of a permitted first action was found in time
+        optimal = tuple(Action(a) for a in np.nonzero(first_mask)[0])
     chosen = _choose(optimal, params.tie_breaking, rng)
-    return PlanResult(robot_action=chosen, human_action=Action(int(out.human_first[chosen])),
+    first_h = int(out.human_first[chosen])
+    return PlanResult(robot_action=chosen, human_action=Action(first_h) if first_h >= 0 else Action.STAY,
                       value=float(out.value), optimal_robot_actions=optimal, exact=proven, nodes=int(out.nodes),
                       elapsed_ms=(time.perf_counter() - start) * 1e3)

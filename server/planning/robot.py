@@ -1,10 +1,12 @@
-"""The robot's driver: the collaborative planner, replanning at every simulation step."""
+"""The robot's driver: the collaborative planner, replanning at every simulation step, with the
+safety layer of server/planning/safety.py over its first action (the protocol's `planner.safety`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from server.planning.planner import MODES, PlannerParams, plan
+from server.planning import safety
+from server.planning.planner import MODES, PlannerParams, PlanResult, plan
 from server.sim.control import Controller, Decision
 from server.sim.model import Action
 from server.sim.trial import Observation
@@ -21,8 +23,11 @@ class PlannerRobot(Controller):
     name = "planner"
 
     def __init__(self, protocol: Protocol, alpha: float, mode: str | None = None, seed: int = 0,
-                 budget_s: float | None = None):
+                 budget_s: float | None = None, safety_mode: str | None = None):
         self.params = PlannerParams.from_protocol(protocol)
+        self.safety = safety_mode or protocol.planner.safety
+        if self.safety not in safety.SAFETY_MODES:
+            raise ValueError(f"unknown safety mode {self.safety!r}; expected one of {', '.join(safety.SAFETY_MODES)}")
         self.mode = mode or self.params.mode
         # paper mode's budget per call [s]; the live worker lowers it so a whole tick fits in one step
         self.budget_s = self.params.budget_s if budget_s is None else budget_s
@@ -41,15 +46,51 @@ class PlannerRobot(Controller):
             # car even earns more steps in the goal lane) until the time cap: no driver does that.
             action = Action.ACCELERATE if obs.me.v < self.params.model.v_max else Action.STAY
             return Decision(action, info={"value": None, "exact": None, "elapsed_ms": 0.0, "nodes": 0,
-                                          "human_action": None, "mode": "drive-on"})
-        result = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha,
-                      mode=self.mode, rng=self._rng,
-                      budget_s=self.budget_s if self.mode == "paper" else None)
-        return Decision(result.robot_action, info={
-            "value": result.value,
-            "exact": result.exact,
-            "elapsed_ms": result.elapsed_ms,
-            "nodes": result.nodes,
-            "human_action": result.human_action.label,
+                                          "human_action": None, "mode": "drive-on",
+                                          "safety": self.safety, **_NO_LAYER})
+        kwargs = dict(mode=self.mode, budget_s=self.budget_s if self.mode == "paper" else None)
+        result = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng, **kwargs)
+        chosen, shown, layer = result.robot_action, result, _NO_LAYER
+        if self.safety != "none" and obs.other is not None:
+            chosen, shown, layer = self._filter(obs, result, kwargs)
+        return Decision(chosen, info={
+            "value": shown.value,
+            "exact": shown.exact,
+            "elapsed_ms": result.elapsed_ms + (shown.elapsed_ms if shown is not result else 0.0),
+            "nodes": result.nodes + (shown.nodes if shown is not result else 0),
+            "human_action": shown.human_action.label,
             "mode": self.mode,
+            "safety": self.safety,
+            **layer,
         })
+
+    def _filter(self, obs: Observation, result: PlanResult, kwargs: dict) -> tuple:
+        """The safety layer's choice (server/planning/safety.py): the action, the plan it follows and
+        the layer's record for the tick."""
+        model = self.params.model
+        chk = safety.check(self.safety, model, obs.other, obs.me)
+        optimal = result.optimal_robot_actions
+        safe_optimal = tuple(a for a in optimal if chk.safe[a])
+        record = {"safety_rejected": "+".join(a.label for a in chk.rejected), "safety_override": False,
+                  "safety_fallback": False}
+        if chk.safe[result.robot_action]:
+            return result.robot_action, result, record
+        if safe_optimal:  # another optimal first action is safe: the tie broken among the safe ones
+            chosen = safe_optimal[int(self._rng.integers(len(safe_optimal)))] if (
+                len(safe_optimal) > 1 and self.params.tie_breaking == "random") else safe_optimal[0]
+            return chosen, result, record
+        record["safety_override"] = True
+        if chk.safe.any():  # the best safe first action, by the exact value of the restricted problem
+            best = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng,
+                        first_mask=chk.safe, **kwargs)
+            return best.robot_action, best, record
+        record["safety_fallback"] = True  # nothing is safe: keep the cars apart longest
+        steps = 2 * model.sim_steps_per_planner_step
+        apart = safety.apart_steps(model, obs.other, obs.me, steps)
+        apart = np.where(chk.allowed, apart, -1)
+        longest = {Action(a) for a in np.nonzero(apart == apart.max())[0]}
+        chosen = next(a for a in (result.robot_action, *optimal, *Action) if a in longest)
+        return chosen, result, record
+
+
+_NO_LAYER = {"safety_rejected": None, "safety_override": None, "safety_fallback": None}

@@ -112,7 +112,8 @@ class SessionManager:
             if p is None:
                 raise flow.FlowError(404, "unknown_token", "unknown participant")
             protocol = flow.protocol_of(p)
-            trial = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world)
+            trial = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world,
+                                     safety=protocol.planner.safety)
             if trial.outcome is not None:  # ended but the step did not move (a crash in between)
                 flow.trial_over(s, p, trial.index, trial.outcome)
                 raise flow.FlowError(409, "wrong_step", f"not driving now: step is {p.step}", p.step)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
+from server.sim.attribution import Cause, collision_cause
 from server.sim.measures import agent_merge_time, success
 from server.sim.model import Action, CarState, TaskModel
 from server.sim.world import HUMAN, ROBOT, World, WorldState
@@ -74,6 +75,7 @@ class TrialResult:
     human: AgentResult
     robot: AgentResult
     ticks: int
+    collision_cause: Cause | None = None  # robot, human or both (server/sim/attribution.py)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -214,6 +216,8 @@ class Trial:
                 reward=round(a.reward, 9), exit_time_s=a.exit_time,
             )
 
-        return TrialResult(outcome=self._outcome, collision=self._outcome == "collision",
+        collided = self._outcome == "collision"
+        return TrialResult(outcome=self._outcome, collision=collided,
                            duration_s=self.t, human=agent(HUMAN), robot=agent(ROBOT),
-                           ticks=len(self.ticks))
+                           ticks=len(self.ticks),
+                           collision_cause=collision_cause(self.model, self.ticks) if collided else None)

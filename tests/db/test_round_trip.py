@@ -176,7 +176,8 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                 "human_reward": t.human_reward, "robot_reward": t.robot_reward, "collision": t.collision,
                 "world_collision": t.world_collision, "planner_value": planner.get("value"),
                 "planner_elapsed_ms": planner.get("elapsed_ms"), "planner_exact": planner.get("exact"),
-                "planner_nodes": planner.get("nodes"),
+                "planner_nodes": planner.get("nodes"), "safety_override": planner.get("safety_override"),
+                "safety_rejected": planner.get("safety_rejected") or None,
             })
     assert len(ticks) == len(expected) > 19 * 10
     for got, want in zip(ticks, expected, strict=True):

@@ -1,0 +1,176 @@
+"""The safety layer over the collaborative planner: the robot never drives into a participant.
+
+The collaborative optimum assumes the human will edge aside (in its non-goal lane the human earns 0,
+so dodging costs the joint plan nothing), and replanning every simulation step keeps assuming it.
+The layer filters the robot's first action; the planner's optimiser is unchanged. Modes
+(the protocol's `planner.safety`):
+
+- `none`: the planner as published.
+- `one-step`: a robot action passes when, held for one planner step, it keeps the footprints apart at
+  every simulation state for every allowed human action held over that step. It does not see a
+  human who switches actions within the step, and it rejects every action when the human alone
+  could drive into the robot.
+- `viable` (default): a robot action passes when, for every allowed human action this simulation
+  step, (1) the step causes no collision the robot is responsible for, and (2) the next state lies in
+  the robot's safe set, from which holding its lateral position and braking when it follows keeps it
+  free of blame whatever the human does, switching at every simulation step. Responsibility is the
+  rule of `server/sim/attribution.py` (the car whose own move closed the gap; the rear car on a
+  longitudinal closure, unless the front car cut in too close to escape). The safe set:
+  * laterally apart (`|dx| >= W`): safe; only a lateral move can close the gap, and the robot holds;
+  * in the same lateral band (`|dx| < W`, one behind the other), the robot behind: it must be able to
+    stop behind the human braking at most `a`, whatever the human does (`brake_safe`);
+  * in the band with the robot ahead: safe, unless the robot entered the band by its own move in this
+    step; then the human behind must be able to stop behind the robot (no cut-in too close).
+  The set is invariant: from any state in it, braking (behind) or any non-lateral action (otherwise)
+  keeps the next state in it for every human action, so a safe action always exists, except where
+  the human's own move put the robot in danger (a human cutting in too close).
+
+Choosing (`choose`): among the planner's optimal first actions take a safe one (ties broken as the
+planner breaks them); if none is optimal and safe, the safe action of highest plan value (the exact
+planner is re-run over the safe first actions only); if no action is safe, the one that keeps the
+cars apart longest against every held human action (ties: the planner's choice, then its other
+optimal actions).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.sim.model import N_ACTIONS, Action, CarState, TaskModel
+
+SAFETY_MODES: tuple[str, ...] = ("none", "one-step", "viable")
+# [m] added to the footprint in the layer's own tests: read-back rounding in SUMO (< 1e-6 m) must not
+# turn a just-safe prediction into a touch.
+MARGIN_M = 0.01
+_LATERAL = (Action.RIGHT, Action.LEFT)
+
+
+@dataclass(frozen=True)
+class SafetyCheck:
+    mode: str
+    safe: np.ndarray  # (N_ACTIONS,) bool: allowed robot actions that pass
+    allowed: np.ndarray  # (N_ACTIONS,) bool: robot actions allowed at the state
+
+    @property
+    def rejected(self) -> tuple[Action, ...]:
+        return tuple(Action(a) for a in np.nonzero(self.allowed & ~self.safe)[0])
+
+
+def _allowed(model: TaskModel, car: CarState) -> np.ndarray:
+    return model.allowed_mask_arrays(np.float64(car.x))
+
+
+def _step(model: TaskModel, car: CarState, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return model.step_arrays(np.float64(car.y), np.float64(car.x), np.float64(car.v), actions)
+
+
+def one_step_safe(model: TaskModel, human: CarState, robot: CarState) -> SafetyCheck:
+    """Robot actions that, held one planner step, stay apart from every held allowed human action."""
+    ha, ra = _allowed(model, human), _allowed(model, robot)
+    acts = np.arange(N_ACTIONS)
+    hy, hx, hv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in human)
+    ry, rx, rv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in robot)
+    h_act, r_act = acts[None, :], acts[:, None]  # (robot action, human action)
+    hit = np.zeros((N_ACTIONS, N_ACTIONS), dtype=bool)
+    for _ in range(model.sim_steps_per_planner_step):
+        hy, hx, hv = model.step_arrays(hy, hx, hv, h_act)
+        ry, rx, rv = model.step_arrays(ry, rx, rv, r_act)
+        hit |= (np.abs(hy - ry) < model.car_length + MARGIN_M) & (np.abs(hx - rx) < model.car_width + MARGIN_M)
+    safe = ra & ~(hit & ha[None, :]).any(axis=1)
+    return SafetyCheck("one-step", safe, ra)
+
+
+def _lateral_speed_bound(model: TaskModel, v: np.ndarray) -> np.ndarray:
+    """The least longitudinal speed a car at speed v can have in one step (turning) [m/s]."""
+    vx = np.minimum(v, model.v_lat)
+    return np.sqrt(np.maximum(v * v - vx * vx, 0.0))
+
+
+def brake_safe(model: TaskModel, rear_y, rear_v, front_y, front_v) -> np.ndarray:
+    """The rear car, braking at `a` from now on, stays at least a car length behind the front car
+    whatever the front car does (its least progress: braking at `a` and turning at once), until the
+    rear car stops. Arrays broadcast."""
+    ry, rv, fy, fv = (np.array(a, dtype=float) for a in np.broadcast_arrays(rear_y, rear_v, front_y, front_v))
+    ok = fy - ry >= model.car_length + MARGIN_M
+    dv = model.accel * model.dt
+    steps = int(np.ceil(float(rv.max(initial=0.0)) / dv)) + 1 if rv.size else 0
+    for _ in range(steps):
+        ry = ry + rv * model.dt
+        rv = np.maximum(rv - dv, 0.0)
+        fy = fy + _lateral_speed_bound(model, fv) * model.dt
+        fv = np.maximum(fv - dv, 0.0)
+        ok &= fy - ry >= model.car_length + MARGIN_M
+    return ok
+
+
+def viable_safe(model: TaskModel, human: CarState, robot: CarState) -> SafetyCheck:
+    """Robot actions that keep it blameless this step and leave it in its safe set (module docstring)."""
+    ha, ra = _allowed(model, human), _allowed(model, robot)
+    acts = np.arange(N_ACTIONS)
+    W, L = model.car_width + MARGIN_M, model.car_length + MARGIN_M
+    # (robot action, human action)
+    ry1, rx1, rv1 = (a[:, None] for a in _step(model, robot, acts))
+    hy1, hx1, hv1 = (a[None, :] for a in _step(model, human, acts))
+    side = np.sign(human.x - robot.x)  # where the human is, laterally, from the robot
+    r_toward = (acts[:, None] == _LATERAL[0]) | (acts[:, None] == _LATERAL[1])
+    r_toward = r_toward & (np.sign(rx1 - robot.x) == side) & (side != 0)
+    h_toward = ((acts[None, :] == _LATERAL[0]) | (acts[None, :] == _LATERAL[1])) & (np.sign(hx1 - human.x) == -side) \
+        & (side != 0)
+    was_apart = abs(human.x - robot.x) >= W
+    dx1, dy1 = np.abs(hx1 - rx1), np.abs(hy1 - ry1)
+    touch = (dx1 < W) & (dy1 < L)
+    robot_behind = ry1 < hy1
+    if was_apart:  # a touch closes laterally: the robot is to blame when it moved toward the human
+        blamed = touch & r_toward
+    else:  # a touch closes longitudinally: the rear car is to blame
+        blamed = touch & robot_behind
+    in_band = (dx1 < W) & ~touch
+    entered_by_robot = in_band & was_apart & r_toward  # the robot's move put the cars in one band
+    # A band the human entered alone (it cut in) cannot be held against the robot.
+    entered_by_human_only = in_band & was_apart & h_toward & ~r_toward
+    shape = (N_ACTIONS, N_ACTIONS)
+    ry1, rv1, hy1, hv1 = (np.broadcast_to(a, shape) for a in (ry1, rv1, hy1, hv1))
+    unsafe_state = np.zeros(shape, dtype=bool)
+    follow = in_band & ~entered_by_human_only & robot_behind & ha[None, :] & ra[:, None]
+    if follow.any():  # the robot must be able to stop behind the human
+        unsafe_state[follow] = ~brake_safe(model, ry1[follow], rv1[follow], hy1[follow], hv1[follow])
+    cut_in = in_band & entered_by_robot & ~robot_behind & ha[None, :] & ra[:, None]
+    if cut_in.any():  # the human must be able to stop behind the robot
+        unsafe_state[cut_in] = ~brake_safe(model, hy1[cut_in], hv1[cut_in], ry1[cut_in], rv1[cut_in])
+    bad = (blamed | unsafe_state) & ha[None, :]
+    safe = ra & ~bad.any(axis=1)
+    return SafetyCheck("viable", safe, ra)
+
+
+def check(mode: str, model: TaskModel, human: CarState, robot: CarState) -> SafetyCheck:
+    if mode == "one-step":
+        return one_step_safe(model, human, robot)
+    if mode == "viable":
+        return viable_safe(model, human, robot)
+    raise ValueError(f"unknown safety mode {mode!r}; expected one of {', '.join(SAFETY_MODES)}")
+
+
+def _allowed_here(model: TaskModel, x: np.ndarray, action: np.ndarray) -> np.ndarray:
+    return np.take_along_axis(model.allowed_mask_arrays(x), action[..., None], axis=-1)[..., 0]
+
+
+def apart_steps(model: TaskModel, human: CarState, robot: CarState, steps: int) -> np.ndarray:
+    """Per robot action held (turns stop at the road's edge), the fewest simulation steps until the
+    footprints touch against every allowed held human action (`steps + 1`: they stay apart)."""
+    ha = _allowed(model, human)
+    acts = np.arange(N_ACTIONS)
+    hy, hx, hv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in human)
+    ry, rx, rv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in robot)
+    h_act, r_act = np.broadcast_to(acts[None, :], hy.shape), np.broadcast_to(acts[:, None], ry.shape)
+    first = np.full((N_ACTIONS, N_ACTIONS), steps + 1)
+    for k in range(1, steps + 1):
+        h_now = np.where(_allowed_here(model, hx, h_act), h_act, Action.STAY)
+        r_now = np.where(_allowed_here(model, rx, r_act), r_act, Action.STAY)
+        hy, hx, hv = model.step_arrays(hy, hx, hv, h_now)
+        ry, rx, rv = model.step_arrays(ry, rx, rv, r_now)
+        hit = (np.abs(hy - ry) < model.car_length) & (np.abs(hx - rx) < model.car_width)
+        first = np.where(hit & (first > steps), k, first)
+    first = np.where(ha[None, :], first, steps + 1)
+    return first.min(axis=1)
