@@ -47,6 +47,7 @@ class AnalysedStudy:
     require_driving_licence: bool
     source: str = ""
     notes: list[str] = field(default_factory=list)
+    studies: pd.DataFrame = field(default_factory=pd.DataFrame)  # the export's studies.csv rows
 
     @property
     def n_participants(self) -> int:
@@ -114,5 +115,5 @@ def apply_exclusions(data: ExportData, protocol: Protocol, *, include_simulated:
         trials=analysed, participants=participants, ticks=ticks, exclusions=steps,
         n_participants_exported=int(data.participants["participant_id"].nunique()),
         n_trials_exported=len(data.trials), include_simulated=include_sim,
-        require_driving_licence=need_licence, source=data.source, notes=notes,
+        require_driving_licence=need_licence, source=data.source, notes=notes, studies=data.studies,
     )

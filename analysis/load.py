@@ -6,7 +6,7 @@ rest of the analysis sees real booleans. Empty merge times (failed agents) becom
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +118,7 @@ class ExportData:
     responses: pd.DataFrame
     ticks: pd.DataFrame
     source: str = ""
+    studies: pd.DataFrame = field(default_factory=pd.DataFrame)  # studies.csv (optional): provenance
 
 
 def export_protocol(export_dir: str | Path, study_id: str | int | None = None) -> tuple[Protocol, Path] | None:
@@ -152,6 +153,9 @@ def load_export(export_dir: str | Path, *, study_id: str | None = None) -> Expor
         columns=["participant_id", "trial_index", "practice", "q1", "q2", "q1_value", "q2_value"])
     ticks = _read(d / "ticks.csv") if (d / "ticks.csv").is_file() else pd.DataFrame(
         columns=["participant_id", "trial_index", "tick", "t_s"])
+    studies = _read(d / "studies.csv", ("study_id",)) if (d / "studies.csv").is_file() else pd.DataFrame(
+        columns=["study_id"])
+    studies["study_id"] = studies["study_id"].astype(str)
 
     for col in PARTICIPANT_BOOLS:
         # A licence that is not recorded is not a licence; simulated/completed default to False.
@@ -184,6 +188,7 @@ def load_export(export_dir: str | Path, *, study_id: str | None = None) -> Expor
             if "study_id" not in df.columns:
                 raise ExportError(f"{file}: no study_id column to select study {study_id!r} by")
         participants = participants[participants["study_id"] == str(study_id)]
+        studies = studies[studies["study_id"] == str(study_id)]
         trials = trials[trials["study_id"] == str(study_id)]
         keep = set(participants["participant_id"])
         responses = responses[responses["participant_id"].isin(keep)]
@@ -196,4 +201,4 @@ def load_export(export_dir: str | Path, *, study_id: str | None = None) -> Expor
     trials["alpha"] = trials["alpha"].round(9)
     return ExportData(participants=participants.reset_index(drop=True), trials=trials.reset_index(drop=True),
                       responses=responses.reset_index(drop=True), ticks=ticks.reset_index(drop=True),
-                      source=str(d))
+                      source=str(d), studies=studies.reset_index(drop=True))

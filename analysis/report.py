@@ -34,6 +34,7 @@ from analysis.measures import (
     trial_ticks,
 )
 from analysis.results import PAPER_COMPARISON, alpha_key, compute_stats, ttest_key
+from server.provenance import provenance
 from study_protocol.schema import Protocol, Question
 
 SIGNIFICANCE_LEVEL = 0.05
@@ -108,7 +109,21 @@ def _meta(study: AnalysedStudy, protocol: Protocol, content: ReportContent) -> d
         "cross_check": {"checked": content.cross_check["checked"],
                         "mismatches": len(content.cross_check["mismatches"]),
                         "without_ticks": content.cross_check["without_ticks"]},
+        "provenance": _provenance(study),
     }
+
+
+def _provenance(study: AnalysedStudy) -> dict:
+    """The code that made this report, and the code that created each study of the data (studies.csv;
+    None where the export does not say)."""
+    def cell(row, col: str) -> str | None:
+        value = row.get(col)
+        return None if value is None or (isinstance(value, float) and np.isnan(value)) else str(value)
+
+    return {"report": provenance(),
+            "studies": [{"study_id": cell(r, "study_id"), "software_version": cell(r, "software_version"),
+                         "software_commit": cell(r, "software_commit")}
+                        for r in study.studies.to_dict("records")]}
 
 
 # --- files -----------------------------------------------------------------------------------------

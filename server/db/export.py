@@ -39,6 +39,7 @@ from sqlalchemy import Connection, Engine, func, select
 
 from server import provenance
 from server.db.database import Database
+from server.db.engine import command_url
 from server.db.models import Event, Participant, Response, Study, Tick, Trial
 from server.db.queries import ANSWER_COLUMNS, questions
 from study_protocol.loader import protocol_from_json
@@ -498,7 +499,7 @@ def _export(db: Database, out: Path, study_id: int | None) -> dict[str, Path]:
     current, head = db.current_revision(), db.head_revision()
     if current != head:
         raise ExportError(f"the database is at migration {current or '(none)'}, this code at {head}; "
-                          "run `merge-study migrate` first")
+                          f"run `merge-study migrate --db {command_url(db.url)}` first")
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     parts: list[tuple[Path, Path]] = []
