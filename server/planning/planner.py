@@ -142,7 +142,7 @@ def plan(protocol_or_params: Protocol | PlannerParams, human: CarState | None, r
         proven = out.proven
     values = out.action_values
     optimal = tuple(Action(a) for a in np.nonzero((values >= out.value - tol) & np.isfinite(values))[0])
-    if not optimal and first_mask is not None:  # only with a first_mask: no plan of a permitted first action was found in time
+    if not optimal and first_mask is not None:  # paper mode ran out of time before a permitted plan
         optimal = tuple(Action(a) for a in np.nonzero(first_mask)[0])
     chosen = _choose(optimal, params.tie_breaking, rng)
     first_h = int(out.human_first[chosen])

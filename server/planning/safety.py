@@ -19,11 +19,14 @@ The layer filters the robot's first action; the planner's optimiser is unchanged
   * laterally apart (`|dx| >= W`): safe; only a lateral move can close the gap, and the robot holds;
   * in the same lateral band (`|dx| < W`, one behind the other), the robot behind: it must be able to
     stop behind the human braking at most `a`, whatever the human does (`brake_safe`);
-  * in the band with the robot ahead: safe, unless the robot entered the band by its own move in this
-    step; then the human behind must be able to stop behind the robot (no cut-in too close).
-  The set is invariant: from any state in it, braking (behind) or any non-lateral action (otherwise)
-  keeps the next state in it for every human action, so a safe action always exists, except where
-  the human's own move put the robot in danger (a human cutting in too close).
+  * in the band with the robot ahead: the robot, accelerating, must stay ahead of a human who keeps
+    its speed (`coast_safe`: it never brakes in the way of a participant who holds no key); and when
+    the robot entered the band by its own move in this step, the human behind must also be able to
+    stop behind the robot braking (`brake_safe`: no cut-in too close).
+  The set is invariant: from any state in it, braking (behind), accelerating (ahead) or any
+  non-lateral action (apart) keeps the next state in it for every human action, so a safe action
+  always exists, except where the human's own move put the robot in danger (a human cutting in too
+  close).
 
 Choosing (`choose`): among the planner's optimal first actions take a safe one (ties broken as the
 planner breaks them); if none is optimal and safe, the safe action of highest plan value (the exact
@@ -105,6 +108,22 @@ def brake_safe(model: TaskModel, rear_y, rear_v, front_y, front_v) -> np.ndarray
     return ok
 
 
+def coast_safe(model: TaskModel, front_y, front_v, rear_y, rear_v) -> np.ndarray:
+    """The front car, accelerating at `a` from now on (up to v_max), stays at least a car length ahead
+    of a rear car that keeps its speed (a participant who holds no key). Arrays broadcast."""
+    fy, fv, ry, rv = (np.array(a, dtype=float) for a in np.broadcast_arrays(front_y, front_v, rear_y, rear_v))
+    ok = fy - ry >= model.car_length + MARGIN_M
+    dv = model.accel * model.dt
+    closing = rv > fv
+    steps = int(np.ceil(float((rv - fv)[closing].max(initial=0.0)) / dv)) + 1 if closing.any() else 0
+    for _ in range(steps):
+        fy = fy + fv * model.dt
+        fv = np.minimum(fv + dv, model.v_max)
+        ry = ry + rv * model.dt
+        ok &= fy - ry >= model.car_length + MARGIN_M
+    return ok
+
+
 def viable_safe(model: TaskModel, human: CarState, robot: CarState) -> SafetyCheck:
     """Robot actions that keep it blameless this step and leave it in its safe set (module docstring)."""
     ha, ra = _allowed(model, human), _allowed(model, robot)
@@ -139,6 +158,9 @@ def viable_safe(model: TaskModel, human: CarState, robot: CarState) -> SafetyChe
     cut_in = in_band & entered_by_robot & ~robot_behind & ha[None, :] & ra[:, None]
     if cut_in.any():  # the human must be able to stop behind the robot
         unsafe_state[cut_in] = ~brake_safe(model, hy1[cut_in], hv1[cut_in], ry1[cut_in], rv1[cut_in])
+    lead = in_band & ~entered_by_human_only & ~robot_behind & ha[None, :] & ra[:, None]
+    if lead.any():  # and a human who keeps its speed must never reach the robot (no braking in its way)
+        unsafe_state[lead] |= ~coast_safe(model, ry1[lead], rv1[lead], hy1[lead], hv1[lead])
     bad = (blamed | unsafe_state) & ha[None, :]
     safe = ra & ~bad.any(axis=1)
     return SafetyCheck("viable", safe, ra)
