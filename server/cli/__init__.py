@@ -10,6 +10,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Plain (click-style) help: the rich panels give every flag a value type ("--help <bool>") and
+    # read "[m]" in a help text as markup.
+    rich_markup_mode=None,
 )
 
 

@@ -62,6 +62,16 @@ def sqlite_path(url: str | URL) -> Path | None:
     return Path(parsed.database)
 
 
+def command_url(url: str | URL) -> str:
+    """The URL as a printed command should pass it (`--db URL`): a SQLite file by its absolute path,
+    so the command works from any folder; the password hidden (`***`)."""
+    parsed = _parse(url)
+    path = sqlite_path(parsed)
+    if path is not None and not path.is_absolute():
+        parsed = parsed.set(database=str(path.resolve()))
+    return parsed.render_as_string(hide_password=True)
+
+
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cursor = dbapi_connection.cursor()
     try:

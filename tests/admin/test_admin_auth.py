@@ -19,6 +19,7 @@ from server import auth
 from server.api.admin import FIRST_RUN_HINT, PUBLIC_ROUTES, first_run_hint
 from server.auth import COOKIE_NAME, SESSION_SALT, LoginLimiter, hash_password
 from server.db import queries
+from server.db.engine import command_url
 from server.db.models import Admin, Event, Participant, Study
 from tests.admin.conftest import PASSWORD, SECRET, USERNAME
 
@@ -298,4 +299,5 @@ def test_first_run_says_how_to_create_an_admin(admin_app):
     with admin_app.db.session() as s:
         s.delete(queries.admin_by_username(s, USERNAME))
     assert first_run_hint(admin_app.db, out) is True
-    assert out.getvalue().strip() == FIRST_RUN_HINT and "merge-study admin create" in FIRST_RUN_HINT
+    assert out.getvalue().strip() == FIRST_RUN_HINT.format(db=command_url(admin_app.db.url))
+    assert f"merge-study admin create NAME --db {command_url(admin_app.db.url)}" in out.getvalue()

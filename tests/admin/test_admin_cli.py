@@ -36,6 +36,15 @@ def _process(*args: str, stdin: str) -> subprocess.CompletedProcess:
                           input=stdin, env=env, timeout=60)
 
 
+def _study_db(path) -> str:
+    """A new, migrated study database at `path` (as `merge-study serve` or `migrate` leaves it)."""
+    url = f"sqlite:///{path}"
+    db = Database(url)
+    db.upgrade()
+    db.dispose()
+    return url
+
+
 def _hash(url: str, username: str) -> str | None:
     db = Database(url)
     try:
@@ -47,7 +56,7 @@ def _hash(url: str, username: str) -> str | None:
 
 
 def test_create_from_the_environment_or_a_prompt_and_never_from_argv(tmp_path):
-    url = f"sqlite:///{tmp_path / 'study.sqlite'}"
+    url = _study_db(tmp_path / "study.sqlite")
     proc = _run("create", "alice", "--db", url, password="a long enough password")
     assert proc.returncode == 0, proc.stderr
     assert "Admin 'alice' created" in proc.stdout and "a long enough password" not in proc.stdout + proc.stderr
@@ -67,7 +76,7 @@ def test_create_from_the_environment_or_a_prompt_and_never_from_argv(tmp_path):
 
 
 def test_refusals_are_one_line_and_change_nothing(tmp_path):
-    url = f"sqlite:///{tmp_path / 'study.sqlite'}"
+    url = _study_db(tmp_path / "study.sqlite")
     proc = _run("create", "alice", "--db", url, password="short")
     assert proc.returncode == 2 and proc.stderr.strip() == "error: the password must have at least 10 characters"
     assert _hash(url, "alice") is None
@@ -83,7 +92,7 @@ def test_refusals_are_one_line_and_change_nothing(tmp_path):
     assert proc.returncode == 0 and verify_password(_hash(url, "alice"), "a brand new password")
 
 
-def test_serve_says_how_to_create_the_first_admin(tmp_path, capfd):
+def test_serve_says_how_to_create_the_first_admin_in_its_own_database(tmp_path, capfd):
     url = f"sqlite:///{tmp_path / 'study.sqlite'}"
     lines: list[str] = []
     app = create_app(Settings(db_url=url, pool_size=0, secret_key="k" * 32), world="kinematic",
@@ -91,10 +100,67 @@ def test_serve_says_how_to_create_the_first_admin(tmp_path, capfd):
     with TestClient(app):
         pass
     err = capfd.readouterr().err
-    assert "No admin account yet: create one with `merge-study admin create NAME`" in err
+    hint = f"No admin account yet: create one with `merge-study admin create NAME --db {url}`"
+    assert hint in err
     assert len(lines) == 1 and "Participant link" in lines[0]  # the participant link stays alone on stdout
-    assert _run("create", "alice", "--db", url, password="a long enough password").returncode == 0
+    # the hint, followed literally in another folder, creates the account in the server's database
+    command = err.split("`")[1].replace("NAME", "alice").split()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    env = {**os.environ, "MERGE_STUDY_ADMIN_PASSWORD": "a long enough password"}
+    env.pop("MERGE_STUDY_DB_URL", None)
+    proc = subprocess.run([sys.executable, "-m", "server", *command[1:]], capture_output=True, text=True,
+                          env=env, cwd=elsewhere, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert _hash(url, "alice") is not None and not (elsewhere / "data").exists()
     with TestClient(create_app(Settings(db_url=url, pool_size=0, secret_key="k" * 32), world="kinematic",
                                announce=lines.append)):
         pass
     assert "No admin account" not in capfd.readouterr().err
+
+
+def test_a_relative_database_is_named_by_its_absolute_path_in_hints(tmp_path):
+    _study_db(tmp_path / "rel.sqlite")
+    _register()
+    old = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        r = CliRunner().invoke(cli, ["admin", "list", "--db", "sqlite:///rel.sqlite"], env={"MERGE_STUDY_DB_URL": None})
+    finally:
+        os.chdir(old)
+    assert r.exit_code == 0
+    assert f"create one with `merge-study admin create NAME --db sqlite:///{tmp_path / 'rel.sqlite'}`" in r.stdout
+
+
+def _refused(proc, *fragments: str) -> None:
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in proc.stderr, proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def test_account_commands_refuse_a_database_that_does_not_exist(tmp_path):
+    env = {**os.environ, "MERGE_STUDY_ADMIN_PASSWORD": "a long enough password"}
+    env.pop("MERGE_STUDY_DB_URL", None)
+
+    def run(*args, cwd=tmp_path, **extra):
+        return subprocess.run([sys.executable, "-m", "server", "admin", *args], capture_output=True, text=True,
+                              env={**env, **extra}, cwd=cwd, timeout=60)
+
+    missing = tmp_path / "missing.sqlite"
+    for args in (("list",), ("create", "alice"), ("set-password", "alice")):
+        _refused(run(*args, "--db", f"sqlite:///{missing}"), f"no database at {missing} (--db)",
+                 f"merge-study migrate --db sqlite:///{missing}")
+    assert not missing.exists()
+    # the default database, in a folder that has none: no data/ folder appears
+    _refused(run("list"), f"no database at {tmp_path / 'data' / 'merge-study.sqlite'} (the default)")
+    assert not (tmp_path / "data").exists()
+    _refused(run("list", MERGE_STUDY_DB_URL=f"sqlite:///{missing}"), f"{missing} (MERGE_STUDY_DB_URL)")
+    # a file that is not a study database yet (empty)
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    _refused(run("list", "--db", f"sqlite:///{empty}"), "holds no study database yet")
+    assert empty.stat().st_size == 0
+    # a bad URL
+    _refused(run("list", "--db", "mysql://x@y/z"), "unsupported database")

@@ -16,11 +16,12 @@ from fastapi import APIRouter, FastAPI
 from server.api.admin import auth, dashboard, data, links, live, pages, studies, trials
 from server.api.admin.context import AdminContext
 from server.db import Database, queries
+from server.db.engine import command_url
 from server.settings import Settings
 
 PUBLIC_ROUTES = frozenset({("GET", "/admin/login"), ("POST", "/api/admin/login")})
-FIRST_RUN_HINT = ("No admin account yet: create one with `merge-study admin create NAME` "
-                  "(then log in at /admin)")
+FIRST_RUN_HINT = ("No admin account yet: create one with `merge-study admin create NAME --db {db}` "
+                  "(then log in at /admin)")  # {db}: the server's database (command_url)
 
 router = APIRouter()
 for _module in (pages, auth, studies, links, dashboard, live, trials, data):
@@ -40,5 +41,5 @@ def first_run_hint(db: Database, out=None) -> bool:
     with db.session() as s:
         if queries.count_admins(s):
             return False
-    print(FIRST_RUN_HINT, file=out or sys.stderr, flush=True)
+    print(FIRST_RUN_HINT.format(db=command_url(db.url)), file=out or sys.stderr, flush=True)
     return True
