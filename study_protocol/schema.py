@@ -111,7 +111,7 @@ class StartState(_Strict):
     robot_speed_max_mps: float = Field(25.0, ge=0)
     lanes: Literal["uniform"] = "uniform"
     robot_palette: list[str] = Field(
-        default=["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf"], min_length=1
+        default=["#d62728", "#1f77b4", "#248a24", "#9467bd", "#c85a00", "#00838f"], min_length=1
     )
     human_colour: str = "#f2f2f2"
 

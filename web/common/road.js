@@ -4,13 +4,29 @@
 // (docs/protocol.md, `frame` messages) on a canvas, using the road/car/human/robot part of the
 // `hello` message as its configuration.
 //
-// World coordinates are the task model's: y metres along the road from the start line (drawn up
-// the screen), x metres across the road from its right edge, growing to the LEFT (so lane 0, the
-// right lane, is drawn on the right).
+// World coordinates are the task model's: y metres along the road from the start line, x metres
+// across the road from its right edge, growing to the LEFT (so lane 0 is the right lane).
+//
+// Layout: the road runs along the canvas's long side. On a landscape canvas it runs left to right
+// (as SUMO's own GUI draws a straight road: driving rightwards, lane 0 at the bottom) and the camera
+// shows LANDSCAPE_VIEW.behindM behind and aheadM ahead of the followed car; on a portrait canvas it runs
+// bottom to top with PORTRAIT_VIEW. Everything is drawn in a "portrait" frame (y up, x right to
+// left) and, in landscape, turned a quarter turn clockwise by the canvas transform; text is drawn
+// upright. After each draw, `metrics` (and the canvas's data-* attributes) say what was computed:
+// layout, pixels per metre, the car's length in pixels, metres visible ahead of and behind the car.
 
 const BLINK_HZ = 1.5; // indicator blink rate [Hz]
 const MAX_TILT_RAD = 0.35; // largest drawn heading change of a car changing lanes [rad]
 const HEADING_SMOOTHING_S = 0.12; // time constant that smooths the drawn heading [s]
+
+/** The robot's indicator light: bright, so it stands out against every car colour of the protocol's
+ * palette (a WCAG contrast ratio of 3:1 or more; tests/browser/test_road_layout.py checks it). */
+export const INDICATOR_COLOUR = "#ffe066";
+
+/** Metres of road visible behind and ahead of the followed car's centre, per layout. */
+export const LANDSCAPE_VIEW = { behindM: 25, aheadM: 75 };
+export const PORTRAIT_VIEW = { behindM: 20, aheadM: 30 };
+const CAMERA_GLIDE_S = 0.25; // time constant of the camera moving over to the other car [s]
 
 const COLOURS = {
   grass: "#5d8a4e",
@@ -24,8 +40,9 @@ const COLOURS = {
   barrierRed: "#c62828",
   markerText: "#ffffff",
   markerShadow: "rgba(0, 0, 0, 0.55)",
-  indicatorOn: "#ffb300",
-  indicatorGlow: "rgba(255, 179, 0, 0.35)",
+  indicatorOn: INDICATOR_COLOUR,
+  indicatorGlow: "rgba(255, 224, 102, 0.4)",
+  indicatorRing: "rgba(0, 0, 0, 0.6)",
   carShadow: "rgba(0, 0, 0, 0.28)",
   glass: "rgba(25, 35, 50, 0.78)",
   humanOutline: "#111111",
@@ -182,6 +199,29 @@ function luminance(hex) {
   return (0.2126 * ((n >> 16) & 255) + 0.7152 * ((n >> 8) & 255) + 0.0722 * (n & 255)) / 255;
 }
 
+/** WCAG 2 relative luminance of a #rrggbb colour. */
+export function relativeLuminance(hex) {
+  const m = /^#?([0-9a-f]{6})$/i.exec(String(hex).trim());
+  if (!m) throw new Error(`not a #rrggbb colour: ${hex}`);
+  const n = parseInt(m[1], 16);
+  const lin = (c) => {
+    const v = c / 255;
+    return v <= 0.04045 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4;
+  };
+  return 0.2126 * lin((n >> 16) & 255) + 0.7152 * lin((n >> 8) & 255) + 0.0722 * lin(n & 255);
+}
+
+/** WCAG 2 contrast ratio of two #rrggbb colours (1 to 21). */
+export function contrastRatio(a, b) {
+  const [hi, lo] = [relativeLuminance(a), relativeLuminance(b)].sort((x, y) => y - x);
+  return (hi + 0.05) / (lo + 0.05);
+}
+
+/** "landscape" when the canvas is wider than tall (the road along its long side), else "portrait". */
+export function layoutFor(w, h) {
+  return w > h ? "landscape" : "portrait";
+}
+
 /**
  * Draws the road and both cars on a canvas.
  *
@@ -190,9 +230,11 @@ function luminance(hex) {
  * draw(frameA, frameB, alpha, opts) draws the state interpolated between two frames; opts:
  *   nowMs        time for the indicator blink [ms] (default performance.now())
  *   camera       "follow" (default: follow a car), or "whole" (fit the whole road, for overviews)
- *   follow       "human" (default) or "robot": the car the camera follows
- *   viewLengthM  metres of road visible from bottom to top in "follow" mode (default 50)
- *   anchor       where the followed car sits, as a fraction of the height from the bottom (0.4)
+ *   follow       "human" (default) or "robot": the car the camera follows; once it has left the
+ *                road the camera glides over to the other car while that one is still driving
+ *   layout       "landscape" or "portrait" (default: from the canvas's shape, see layoutFor)
+ *   viewLengthM  metres of road visible along the road in "follow" mode (default from the layout)
+ *   anchor       where the followed car sits, as a fraction of viewLengthM from the rear edge
  *   labels       optional { human: "P", robot: "R" }: small labels drawn beside the cars
  *   markers      draw "distance to the end" markers beside the road (default true)
  */
@@ -201,6 +243,9 @@ export class RoadView {
     this.canvas = canvas;
     this.ctx = canvas.getContext("2d");
     this.cameraY = 0;
+    this.cameraTarget = null;
+    this.gliding = false;
+    this.metrics = null;
     this.lastDrawMs = null;
     this.headings = { human: 0, robot: 0 };
     this.setConfig(config);
@@ -219,6 +264,8 @@ export class RoadView {
     this.humanColour = config?.human?.colour ?? "#f2f2f2";
     this.robotColour = config?.robot?.colour ?? "#1f77b4";
     this.headings = { human: 0, robot: 0 };
+    this.cameraTarget = null;
+    this.gliding = false;
   }
 
   /** Match the canvas's backing store to its displayed size; returns the CSS size. */
@@ -233,15 +280,26 @@ export class RoadView {
       this.canvas.height = h;
     }
     this.ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    this.dpr = dpr;
     return { w: cssW, h: cssH };
   }
 
   draw(frameA, frameB, alpha, opts = {}) {
     const nowMs = opts.nowMs ?? performance.now();
     const frame = interpolateFrame(frameA, frameB, alpha);
-    const { w, h } = this.resize();
-    const view = this._camera(frame, w, h, opts);
+    const { w: cssW, h: cssH } = this.resize();
+    const layout = opts.layout ?? layoutFor(cssW, cssH);
+    this.landscape = layout === "landscape";
+    this.cssW = cssW;
+    // w x h is the drawing frame: the road along h; in landscape it is turned a quarter turn clockwise
+    // onto the canvas (drawing x -> canvas y, drawing y -> canvas width - x)
+    const w = this.landscape ? cssH : cssW;
+    const h = this.landscape ? cssW : cssH;
+    if (this.landscape) this.ctx.setTransform(0, this.dpr, -this.dpr, 0, cssW * this.dpr, 0);
+    const dtS = this.lastDrawMs == null ? Infinity : (nowMs - this.lastDrawMs) / 1000;
+    const view = this._camera(frame, w, h, opts, layout, dtS);
     this._smoothHeadings(frame, nowMs);
+    this._publish(view, layout, cssW, cssH);
 
     const ctx = this.ctx;
     ctx.save();
@@ -267,28 +325,79 @@ export class RoadView {
 
   // --- camera and projection ---
 
-  _camera(frame, w, h, opts) {
+  _camera(frame, w, h, opts, layout, dtS) {
     const lengthM = this.road.lengthM;
     if (opts.camera === "whole") {
       const spanM = lengthM + 20; // 10 m behind the start and beyond the end
       const scale = Math.max(0.5, h / spanM);
-      return this._view(w, h, scale, -10, 0);
+      this.cameraTarget = null;
+      return this._view(w, h, scale, -10, "whole");
     }
-    const viewLengthM = opts.viewLengthM ?? 50;
-    const anchor = opts.anchor ?? 0.4;
+    const preset = layout === "landscape" ? LANDSCAPE_VIEW : PORTRAIT_VIEW;
+    const viewLengthM = opts.viewLengthM ?? preset.behindM + preset.aheadM;
+    const anchor = opts.anchor ?? preset.behindM / (preset.behindM + preset.aheadM);
     const scale = h / viewLengthM;
-    const target = frame?.[opts.follow === "robot" ? "robot" : "human"];
-    if (target) this.cameraY = target.y;
-    // The camera holds still once the followed car has left the road.
+    const first = opts.follow === "robot" ? "robot" : "human";
+    const other = first === "robot" ? "human" : "robot";
+    // The followed car; once it has left the road, the other one while it still drives (no empty road);
+    // with both gone the camera holds still.
+    const name = frame?.[first] ? first : frame?.[other] ? other : null;
+    if (name) {
+      const y = frame[name].y;
+      if (this.cameraTarget != null && name !== this.cameraTarget) this.gliding = true;
+      this.cameraTarget = name;
+      if (this.gliding && dtS > 0 && dtS < 0.5) {
+        this.cameraY += (y - this.cameraY) * (1 - Math.exp(-dtS / CAMERA_GLIDE_S));
+        if (Math.abs(y - this.cameraY) < 0.05) this.gliding = false;
+      } else {
+        this.cameraY = y;
+        this.gliding = false;
+      }
+    }
     const bottomY = this.cameraY - anchor * viewLengthM;
-    return this._view(w, h, scale, bottomY, 0);
+    return this._view(w, h, scale, bottomY, name);
   }
 
-  _view(w, h, scale, bottomY) {
+  _publish(view, layout, cssW, cssH) {
+    const m = {
+      layout,
+      width: cssW,
+      height: cssH,
+      pxPerM: view.scale,
+      carLengthPx: this.car.lengthM * view.scale,
+      camera: view.followed ?? "none",
+      aheadM: view.followed === "whole" ? null : view.topY - this.cameraY,
+      behindM: view.followed === "whole" ? null : this.cameraY - view.bottomY,
+    };
+    this.metrics = m;
+    const d = this.canvas.dataset;
+    d.layout = m.layout;
+    d.pxPerM = m.pxPerM.toFixed(3);
+    d.carLengthPx = m.carLengthPx.toFixed(1);
+    d.aheadM = m.aheadM == null ? "" : m.aheadM.toFixed(2);
+    d.behindM = m.behindM == null ? "" : m.behindM.toFixed(2);
+    d.camera = m.camera;
+  }
+
+  /** Runs `draw` with the canvas's plain (upright) transform, for text. */
+  _upright(ctx, draw) {
+    ctx.save();
+    ctx.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
+    draw();
+    ctx.restore();
+  }
+
+  /** Canvas (CSS pixel) position of a point of the drawing frame. */
+  _toCanvas(x, y) {
+    return this.landscape ? [this.cssW - y, x] : [x, y];
+  }
+
+  _view(w, h, scale, bottomY, followed) {
     const roadW = this.road.widthM;
     const cx = w / 2;
     return {
       scale,
+      followed,
       bottomY,
       topY: bottomY + h / scale,
       sx: (x) => cx + (roadW / 2 - x) * scale,
@@ -413,18 +522,23 @@ export class RoadView {
     const stepM = lengthM > 120 ? 50 : 25;
     const fontPx = Math.round(clamp(view.scale * 1.6, 12, 18));
     const x = view.sx(widthM) - 1.6 * view.scale - 6;
-    ctx.font = `600 ${fontPx}px system-ui, -apple-system, "Segoe UI", Roboto, Arial, sans-serif`;
-    ctx.textAlign = "right";
-    ctx.textBaseline = "middle";
     for (let d = stepM; d < lengthM; d += stepM) {
       const y = view.sy(lengthM - d);
       if (y < -20 || y > h + 20) continue;
       const text = `${d} m`;
-      ctx.fillStyle = COLOURS.markerShadow;
-      ctx.fillText(text, x + 1, y + 1);
       ctx.fillStyle = COLOURS.markerText;
-      ctx.fillText(text, x, y);
       ctx.fillRect(x + 3, y - 1, Math.max(4, 0.9 * view.scale), 2);
+      // upright text: beside the road (portrait) or above it, centred on the marker (landscape)
+      const [cx, cy] = this._toCanvas(x, y);
+      this._upright(ctx, () => {
+        ctx.font = `600 ${fontPx}px system-ui, -apple-system, "Segoe UI", Roboto, Arial, sans-serif`;
+        ctx.textAlign = this.landscape ? "center" : "right";
+        ctx.textBaseline = this.landscape ? "bottom" : "middle";
+        ctx.fillStyle = COLOURS.markerShadow;
+        ctx.fillText(text, cx + 1, cy + 1);
+        ctx.fillStyle = COLOURS.markerText;
+        ctx.fillText(text, cx, cy);
+      });
     }
   }
 
@@ -496,11 +610,18 @@ export class RoadView {
         ctx.beginPath();
         ctx.arc(px, yEnd, r, 0, Math.PI * 2);
         ctx.fill();
+        ctx.lineWidth = Math.max(1, 0.06 * s);
+        ctx.strokeStyle = COLOURS.indicatorRing;
+        ctx.stroke();
       }
     }
     ctx.restore();
 
-    if (label) this._drawLabel(ctx, cx + W / 2 + 6, cy, label);
+    if (label) {
+      // beside the car (portrait) or below it (landscape), upright
+      const [lx, ly] = this._toCanvas(cx + W / 2 + 6, cy);
+      this._upright(ctx, () => this._drawLabel(ctx, lx, ly, label));
+    }
   }
 
   _drawLabel(ctx, x, y, text) {
@@ -509,10 +630,13 @@ export class RoadView {
     ctx.textBaseline = "middle";
     const padX = 5;
     const w = ctx.measureText(text).width + 2 * padX;
+    // in landscape the point is the label's top centre, else its left middle
+    const left = this.landscape ? x - w / 2 : x;
+    const mid = this.landscape ? y + 10 : y;
     ctx.fillStyle = COLOURS.labelBackground;
-    roundedRectPath(ctx, x, y - 10, w, 20, 4);
+    roundedRectPath(ctx, left, mid - 10, w, 20, 4);
     ctx.fill();
     ctx.fillStyle = COLOURS.labelText;
-    ctx.fillText(text, x + padX, y);
+    ctx.fillText(text, left + padX, mid);
   }
 }

@@ -80,6 +80,7 @@ function progressText(state) {
     case "questions":
       return `${driveName(state)} · questions`;
     case "debrief":
+    case "screened_out":
       return "Finished";
     default:
       return "";
@@ -128,6 +129,7 @@ function render(state, { force = false } = {}) {
       view = questionsView(state, ctx);
       break;
     case "debrief":
+    case "screened_out": // not eligible: thanked, with its own code or redirect, no drive
       view = debriefView(state, ctx);
       break;
     case "declined":

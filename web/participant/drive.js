@@ -9,14 +9,17 @@ const RECONNECT_DELAYS_MS = [500, 1000, 2000, 4000, 5000];
 const SILENCE_TIMEOUT_MS = 5000; // no message for this long on an open socket: treat it as dead
 const CONNECT_TIMEOUT_MS = 8000; // no hello this long after opening a connection: try again
 const RESTORED_BANNER_MS = 4000;
-const END_MESSAGE_MS = 1400; // how long "Drive finished" shows before the questions
+const END_MESSAGE_MS = 1200; // how long the end-of-drive message shows before the next step
 const COUNTDOWN_FALLBACK_MS = 1600;
 const GO_MS = 700;
 
+// What ended the drive, in words true for every way it can end: nothing here says whether anyone
+// reached their lane ("completed" only means both cars have passed the end of the road).
+const END_TITLE = "The drive is over";
 const OUTCOME_TEXT = {
-  completed: "Drive finished",
-  collision: "The cars touched — the drive is over",
-  timeout: "Time is up — the drive is over",
+  completed: "Both cars have passed the end of the road.",
+  collision: "The cars touched.",
+  timeout: "The time for this drive ran out.",
 };
 
 function wsUrl(token) {
@@ -160,7 +163,7 @@ class DriveSession {
   // --- rendering ---
 
   _render = (now) => {
-    if (this.destroyed) return;
+    if (this.destroyed || this.over) return; // after the end the last picture stays, still
     this.raf = requestAnimationFrame(this._render);
     const { frameA, frameB, alpha } = this.buffer.sample(now);
     const frame = this.view.draw(frameA, frameB, alpha, { nowMs: now });
@@ -342,7 +345,11 @@ class DriveSession {
     if (frame.human === null && !this.reachedEnd && !this.over) {
       // The participant's car has left the road; the other car may still be driving.
       this.reachedEnd = true;
-      this._showMessage("You have reached the end of the road", "quiet", "The drive ends in a moment.");
+      this._showMessage(
+        "You have passed the end of the road",
+        "quiet",
+        frame.robot ? "The drive ends when the other car has passed it too." : "The drive ends in a moment.",
+      );
     }
     if (this.countdownTick != null && frame.tick > this.countdownTick) this._go();
   }
@@ -431,8 +438,10 @@ class DriveSession {
     this.keys.destroy();
     this._hideCountdown();
     this._hideBanner();
+    cancelAnimationFrame(this.raf);
     const next = nextStep === "questions" ? "Next: two short questions." : null;
-    this._showMessage(OUTCOME_TEXT[outcome] ?? OUTCOME_TEXT.completed, "normal", next);
+    const why = OUTCOME_TEXT[outcome] ?? null;
+    this._showMessage(END_TITLE, "normal", [why, next].filter(Boolean).join(" ") || null);
     const trialIndex = this.trialIndex;
     this.timers.finish = setTimeout(() => this.callbacks.onTrialOver?.(trialIndex), END_MESSAGE_MS);
   }

@@ -5,6 +5,7 @@
 //   ctx.store                   small persistent notes (drafts survive a refresh)
 //   ctx.driveLabel              "the practice drive" / "drive 3" for the current trial
 
+import { RoadView, layoutFor, LANDSCAPE_VIEW, PORTRAIT_VIEW } from "/web/common/road.js";
 import { focusElement, h } from "./dom.js";
 
 /** The server's HTML in a prose block; returns [block, its first heading]. */
@@ -241,8 +242,54 @@ export function demographicsView(state, ctx) {
 
 // --- instructions ---
 
+/**
+ * The instructions' picture: the start of a drive drawn by the driving view's renderer, in the layout
+ * the drive will have in this window (road left to right on a landscape window) and at the drive's
+ * scale, the other car's indicator blinking. Returns { el, destroy }.
+ */
+function previewFigure(preview) {
+  const canvas = h("canvas", {
+    id: "preview-road",
+    role: "img",
+    "aria-label": "Picture: your white car and the other car side by side at the start; the other car's indicator blinks",
+  });
+  const layout = layoutFor(window.innerWidth, window.innerHeight);
+  const el = h(
+    "figure",
+    { class: `preview preview-${layout}`, id: "preview" },
+    canvas,
+    h(
+      "figcaption",
+      {},
+      "The start of a drive: your white car and the other car side by side. The other car's indicator ",
+      "blinks on the side of the lane it wants to reach.",
+    ),
+  );
+  const view = new RoadView(canvas, preview);
+  let raf = null;
+  const draw = (now) => {
+    // the same metres per pixel as the drive in this window (its road view fills the window)
+    const preset = layout === "landscape" ? LANDSCAPE_VIEW : PORTRAIT_VIEW;
+    const spanM = preset.behindM + preset.aheadM;
+    const windowLong = layout === "landscape" ? window.innerWidth : window.innerHeight;
+    const pictureLong = layout === "landscape" ? canvas.clientWidth : canvas.clientHeight;
+    const viewLengthM = Math.min(spanM, Math.max(20, (spanM * pictureLong) / Math.max(1, windowLong)));
+    view.draw(preview.frame, preview.frame, 1, {
+      nowMs: now,
+      layout,
+      viewLengthM,
+      anchor: 0.5,
+      markers: false,
+    });
+    raf = requestAnimationFrame(draw);
+  };
+  raf = requestAnimationFrame(draw);
+  return { el, destroy: () => cancelAnimationFrame(raf) };
+}
+
 export function instructionsView(state, ctx) {
   const [text, heading] = serverText(state.text_html, "How to drive");
+  const figure = state.preview ? previewFigure(state.preview) : null;
   const error = h("p", { class: "form-error", id: "instructions-error", role: "alert" });
   const start = h("button", { type: "button", class: "button primary", id: "instructions-start" }, "Start the practice drive");
   start.addEventListener("click", async () => {
@@ -255,7 +302,14 @@ export function instructionsView(state, ctx) {
       setBusy(start, false);
     }
   });
-  return { el: page(text, h("div", { class: "actions" }, start), error), focusTarget: heading };
+  // the picture goes right after the paragraph that explains the indicator, else after the text
+  const about = [...text.querySelectorAll("p")].find((el) => /indicator/i.test(el.textContent));
+  if (figure && about) about.after(figure.el);
+  return {
+    el: page(text, figure && !about ? figure.el : null, h("div", { class: "actions" }, start), error),
+    focusTarget: heading,
+    destroy: () => figure?.destroy(),
+  };
 }
 
 // --- questions ---
@@ -383,8 +437,9 @@ function safeUrl(url) {
   }
 }
 
+/** The end of the study: the debrief, or the screened-out text; with the completion code and redirect. */
 export function debriefView(state) {
-  const [text, heading] = serverText(state.text_html, "Thank you!");
+  const [text, heading] = serverText(state.text_html, state.step === "screened_out" ? "Thank you" : "Thank you!");
   const completion = state.completion ?? {};
   const timers = [];
   const parts = [text];

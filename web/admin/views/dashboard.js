@@ -10,6 +10,7 @@ const STATUS_KIND = {
   "connection lost (paused)": "warn",
   completed: "ok",
   "declined consent": "bad",
+  "screened out": "warn",
   "link not opened": "",
 };
 
@@ -60,7 +61,7 @@ function conditions(rows, balance) {
       const td = h(
         "td",
         {
-          class: "cell",
+          class: "cell num",
           title: r ? `completed ${r.completed}, collision ${r.collision}, timeout ${r.timeout}, aborted ${r.aborted}, running ${r.started - r.ended}` : "",
         },
         String(n),
@@ -72,12 +73,12 @@ function conditions(rows, balance) {
       return td;
     });
     const total = alphas.reduce((s, a) => s + analysed(cell(road, a)), 0);
-    return h("tr", {}, h("th", {}, `${road} m`), cells, h("td", { class: "num" }, String(total)));
+    return h("tr", {}, h("th", { scope: "row" }, `${road} m`), cells, h("td", { class: "num" }, String(total)));
   });
   const foot = h(
     "tr",
     {},
-    h("td", {}, "all"),
+    h("th", { scope: "row" }, "all"),
     alphas.map((a) => h("td", { class: "num" }, String(roads.reduce((s, road) => s + analysed(cell(road, a)), 0)))),
     h("td", { class: "num" }, String(balance.analysed_trials)),
   );
@@ -91,7 +92,7 @@ function conditions(rows, balance) {
     {},
     h("div", { class: "table-wrap" },
       h("table", { class: "data grid", id: "conditions" },
-        h("thead", {}, h("tr", {}, h("th", {}, "road \\ α"), alphas.map((a) => h("th", { class: "num" }, String(a))), h("th", { class: "num" }, "total"))),
+        h("thead", {}, h("tr", {}, h("th", {}, "road \\ α"), alphas.map((a) => h("th", { class: "num", scope: "col" }, String(a))), h("th", { class: "num", scope: "col" }, "total"))),
         h("tbody", {}, body),
         h("tfoot", {}, foot))),
     h("p", { class: "small", id: "balance" }, spread),
@@ -111,7 +112,7 @@ function exclusions(rows) {
         h("td", {}, x.kind),
         h("td", { class: "mono", title: x.public_id }, shortId(x.public_id)),
         h("td", {}, x.label ?? "–"),
-        h("td", {}, x.trial_id != null ? h("a", { href: `#/trials/${x.trial_id}` }, `#${x.trial_index}`) : "–"),
+        h("td", {}, x.trial_id != null ? h("a", { href: `#/trials/${x.trial_id}` }, `#${x.trial_id}`, ` (index ${x.trial_index})`) : "–"),
         h("td", { class: "wrap" }, x.reason),
       ),
     ),
@@ -146,6 +147,7 @@ export function render(root, [id]) {
           card(d.study.completed, "completed", "card-completed"),
           card(d.participants.filter((p) => p.live).length, "driving now", "card-live"),
           card(d.balance.analysed_trials, "analysed trials", "card-trials"),
+          card(d.screened_out, "screened out (not eligible)", "card-screened-out"),
           card(excludedPeople.size, "participants excluded", "card-excluded"),
           card(d.exclusions.filter((x) => x.kind === "trial").length, "trials aborted", "card-aborted"),
         ),

@@ -67,8 +67,11 @@ export async function render(root, [trialId], ctx) {
 
   root.append(
     h("div", { class: "page-head" },
-      h("h1", {}, `Trial ${t.index}`, t.practice ? [" ", badge("practice")] : null, " of ",
-        h("span", { class: "mono", title: t.public_id }, shortId(t.public_id)), t.label ? ` (${t.label})` : ""),
+      // the trial's id (as in the URL and the trial table's ID column), then whose and which in the schedule
+      h("h1", { id: "replay-title" }, `Trial #${t.trial_id}`, t.practice ? [" ", badge("practice")] : null),
+      h("p", { class: "muted", id: "replay-subtitle" }, "participant ",
+        h("span", { class: "mono", title: t.public_id }, shortId(t.public_id)), t.label ? ` (${t.label})` : "",
+        ` · trial index ${t.index} of the schedule (0: the first)`),
       outcomeBadge(t.outcome),
       h("div", { class: "actions" },
         h("a", { class: "btn", href: `#/studies/${t.study_id}/trials?participant=${t.public_id}` }, "This participant's trials"),
