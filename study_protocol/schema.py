@@ -202,7 +202,7 @@ class StudyInfo(_Strict):
 
 
 class Protocol(_Strict):
-    """A whole study protocol. The defaults are the paper's, as read in TASK_MODEL.md."""
+    """A whole study protocol. The defaults are the paper's, as docs/task_model.md reads it."""
 
     study: StudyInfo
     road: Road = Road()

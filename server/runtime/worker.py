@@ -1,7 +1,7 @@
 """The session worker: one process that owns a libsumo world and a planner and runs trials at 5 Hz.
 
 libsumo holds one simulation per process, so each running trial has a worker process of its own
-(shared/DESIGN.md). The server process only relays keys in and frames out over a Pipe. One tick:
+(docs/architecture.md). The server process only relays keys in and frames out over a Pipe. One tick:
   1. read the keys the participant holds now -> human action
   2. robot action = planner(current state)
   3. step the world with both actions; read back positions, lanes, collisions

@@ -1,4 +1,4 @@
-"""The task model of shared/TASK_MODEL.md and the worlds that run it (SUMO and kinematic)."""
+"""The task model of docs/task_model.md and the worlds that run it (SUMO and kinematic)."""
 
 from server.sim.model import ACTIONS, Action, CarState, TaskModel
 

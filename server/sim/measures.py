@@ -1,4 +1,4 @@
-"""The one definition of an agent's success and merge time (shared/TASK_MODEL.md, "Trial").
+"""The one definition of an agent's success and merge time (docs/task_model.md, "Success and merge time").
 
 Used by the trial runner when a trial ends and by the analysis on exported ticks, so both always
 agree. Times are in seconds from the trial's start.

@@ -1,4 +1,4 @@
-"""The double-lane-merge task model, exactly as shared/TASK_MODEL.md states it.
+"""The double-lane-merge task model, exactly as docs/task_model.md states it.
 
 Scalar functions take and return `CarState`; the `*_arrays` functions are the same rules on numpy
 arrays (any broadcastable shapes), which the planner uses to expand whole trees at once. Every

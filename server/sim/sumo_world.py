@@ -4,7 +4,7 @@ Each simulation step, the task model's dynamics act as the cars' controller: the
 placed with `moveToXY(keepRoute=2)` (speed mode 0, lane-change mode 0), SUMO steps, and the state is
 read back from SUMO through subscriptions (position, speed, lane index). Collisions are decided by the
 task model's footprint test on the read-back states; SUMO's own collision list is logged beside it
-(it does not see side overlaps of cars placed this way, see shared/DESIGN.md).
+(it does not see side overlaps of cars placed this way, see docs/architecture.md).
 
 libsumo holds one simulation per process, so at most one SumoWorld may be open in a process.
 """

@@ -1,4 +1,4 @@
-"""Every rule of TASK_MODEL.md: dynamics, allowed actions, lanes, collisions, rewards."""
+"""Every rule of docs/task_model.md: dynamics, allowed actions, lanes, collisions, rewards."""
 
 from __future__ import annotations
 

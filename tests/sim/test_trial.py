@@ -1,4 +1,4 @@
-"""A whole trial: outcomes, rewards, success and merge time as TASK_MODEL.md defines them."""
+"""A whole trial: outcomes, rewards, success and merge time as docs/task_model.md defines them."""
 
 from __future__ import annotations
 
