@@ -1,0 +1,135 @@
+"""The safety layer's rule (server/planning/safety.py) on hand-made states, and its tick record."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.db.queries import tick_row
+from server.planning import safety
+from server.planning.robot import PlannerRobot
+from server.sim.model import Action, CarState
+from server.sim.trial import Observation, Trial
+from server.sim.world import KinematicWorld
+from study_protocol.schedule import TrialSpec
+
+
+def _obs(robot: CarState, human: CarState, robot_goal: int, human_goal: int) -> Observation:
+    return Observation(t=1.0, me=robot, other=human, my_goal=robot_goal, other_goal=human_goal, road_length_m=200.0)
+
+
+def _names(actions) -> set[str]:
+    return {Action(a).label for a in actions}
+
+
+def test_side_by_side_with_the_human_turning_toward_the_robot(model):
+    # The human (right lane) has drifted left toward the robot (left lane), level with it.
+    human = CarState(10.0, model.lane_centre(0) + 1.5, 15.0)
+    robot = CarState(10.0, model.lane_centre(1), 15.0)
+    chk = safety.check("viable", model, human, robot)
+    # Turning right (toward the human) could meet the human's next turn: the robot's move would close
+    # the gap. Everything that holds or widens the lateral gap leaves a collision to the human alone.
+    assert _names(np.nonzero(chk.safe)[0]) == {"accelerate", "decelerate", "stay", "left"}
+    assert _names(chk.rejected) == {"right"}
+    # The one-step filter cannot tell: the human, turning for a whole second, reaches the robot
+    # whatever it does, so it rejects every action.
+    one = safety.check("one-step", model, human, robot)
+    assert not one.safe.any()
+
+
+def test_side_by_side_apart_every_non_turning_action_is_safe(model):
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(0.0, model.lane_centre(1), 15.0)
+    chk = safety.check("viable", model, human, robot)
+    assert {"accelerate", "decelerate", "stay", "left"} <= _names(np.nonzero(chk.safe)[0])
+    # Lane centres 4 m apart: one turn of each car toward the other leaves more than a car width.
+    step = model.v_lat * model.dt
+    assert (model.lane_width - 2 * step >= model.car_width + safety.MARGIN_M) == bool(chk.safe[Action.RIGHT])
+
+
+def test_the_optimum_untouched_when_it_is_safe(protocol, model):
+    # The robot far ahead of the human: nothing it does can reach the human within the horizon.
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(60.0, model.lane_centre(1), 15.0)
+    for alpha in protocol.conditions.alphas:
+        plain = PlannerRobot(protocol, alpha, safety_mode="none", seed=5)
+        layered = PlannerRobot(protocol, alpha, safety_mode="viable", seed=5)
+        a = plain.act(_obs(robot, human, 0, 1))
+        b = layered.act(_obs(robot, human, 0, 1))
+        assert a.action == b.action
+        assert b.info["safety"] == "viable" and b.info["safety_override"] is False
+        assert b.info["safety_rejected"] == "" and b.info["safety_fallback"] is False
+        assert a.info["safety_override"] is None  # no layer ran
+
+
+def test_no_safe_action_falls_back_to_keeping_apart_longest(protocol, model):
+    # The human cut in 1 m ahead of the robot, in its lane, 10 m/s slower: whatever the robot does,
+    # a human braking now is hit; nothing passes, and the fallback keeps the cars apart longest.
+    robot = CarState(0.0, model.lane_centre(0), 20.0)
+    human = CarState(model.car_length + 1.0, model.lane_centre(0), 10.0)
+    chk = safety.check("viable", model, human, robot)
+    assert not chk.safe.any()
+    robot_ctl = PlannerRobot(protocol, 0.6, safety_mode="viable", seed=1)
+    d = robot_ctl.act(_obs(robot, human, 1, 0))
+    assert d.info["safety_fallback"] is True and d.info["safety_override"] is True
+    apart = safety.apart_steps(model, human, robot, 2 * model.sim_steps_per_planner_step)
+    assert apart[d.action] == apart[chk.allowed].max()
+    assert set(d.info["safety_rejected"].split("+")) == {a.label for a in model.allowed(robot)}
+
+
+def test_a_robot_behind_must_be_able_to_stop(model):
+    # Following in the human's lane: at a long gap everything is fine, at a short one it must brake.
+    human = CarState(150.0, model.lane_centre(0), 15.0)
+    far = safety.check("viable", model, human, CarState(0.0, model.lane_centre(0), 15.0))
+    assert far.safe[Action.ACCELERATE] and far.safe[Action.STAY]
+    # the shortest gap at which braking still works, found by the layer's own rule
+    gaps = np.linspace(model.car_length, 150.0, 600)
+    ok = safety.brake_safe(model, human.y - gaps, 20.0, human.y, human.v)
+    assert not ok[0] and ok[-1] and np.all(np.diff(ok.astype(int)) >= 0)  # monotone in the gap
+    tight = float(gaps[np.argmax(ok)])
+    near = safety.check("viable", model, human, CarState(human.y - tight - 0.5, model.lane_centre(0), 20.0))
+    assert near.safe[Action.DECELERATE] and not near.safe[Action.ACCELERATE]
+
+
+def _state_with_an_unsafe_optimum(protocol, model, rng):
+    """Random side-by-side states until the planner's whole optimum is unsafe (so the layer overrides)."""
+    for _ in range(400):
+        lane = int(rng.integers(0, 2))
+        human = CarState(0.0, model.lane_centre(lane) + float(rng.uniform(-0.3, 1.6)) * (1 - 2 * lane),
+                         float(rng.uniform(10, 20)))
+        robot = CarState(float(rng.uniform(-6, 6)), model.lane_centre(1 - lane), float(rng.uniform(10, 20)))
+        if model.collide(human, robot):
+            continue
+        alpha = float(rng.choice(protocol.conditions.alphas[2:]))
+        plain = PlannerRobot(protocol, alpha, safety_mode="none", seed=0)
+        from server.planning.planner import plan
+
+        res = plan(plain.params, human, robot, 1 - lane, lane, alpha)
+        chk = safety.check("viable", model, human, robot)
+        if chk.safe.any() and not any(chk.safe[a] for a in res.optimal_robot_actions):
+            return human, robot, lane, alpha, res, chk
+    pytest.fail("no state with an unsafe optimum found")
+
+
+def test_an_override_is_in_the_tick_record(protocol, model):
+    human, robot, lane, alpha, res, chk = _state_with_an_unsafe_optimum(protocol, model, np.random.default_rng(11))
+    ctl = PlannerRobot(protocol, alpha, safety_mode="viable", seed=0)
+    d = ctl.act(_obs(robot, human, lane, 1 - lane))
+    assert chk.safe[d.action] and d.action not in res.optimal_robot_actions
+    assert d.info["safety_override"] is True and d.info["safety_fallback"] is False
+    rejected = set(d.info["safety_rejected"].split("+"))
+    assert {a.label for a in res.optimal_robot_actions} <= rejected
+    assert d.info["value"] < res.value  # the best safe plan is worth less than the unsafe optimum
+    # The trial stores it with the tick, and the tick row carries it to the database.
+    spec = TrialSpec(index=1, practice=False, road_length_m=200.0, alpha=alpha, seed=1, robot_colour="#1f77b4",
+                     human_lane=1 - lane, robot_lane=lane, human_speed_mps=human.v, robot_speed_mps=robot.v)
+    trial = Trial(protocol, spec, KinematicWorld(model))
+    trial.start()
+    tick = trial.step(Action.STAY, d.action, planner=d.info)
+    row = tick_row(1, tick)
+    assert row["safety_override"] is True and set(row["safety_rejected"].split("+")) == rejected
+
+
+def test_unknown_safety_mode_is_refused(protocol):
+    with pytest.raises(ValueError, match="unknown safety mode"):
+        PlannerRobot(protocol, 0.5, safety_mode="sometimes")

@@ -1,0 +1,79 @@
+"""Closed loop, both worlds, many seeds, every alpha: with the safety layer the robot never drives
+into a participant. A human who holds no key is never touched at all; the driver models, with and
+without their reflex, meet no collision the robot caused (server/sim/attribution.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.bots.drivers import make_driver
+from server.planning.robot import PlannerRobot
+from server.runtime.headless import run_trial
+from server.sim.sumo_world import SumoWorld
+from server.sim.world import KinematicWorld
+from study_protocol.schedule import draw_trial
+from study_protocol.schema import Condition
+
+
+@pytest.fixture(scope="module")
+def sumo(model, protocol):
+    world = SumoWorld(model, protocol)
+    yield world
+    world.close()
+
+
+def _trials(protocol, seeds):
+    """(spec) for every alpha x seed, road lengths alternating, start states drawn as the schedule does."""
+    roads = protocol.conditions.road_lengths_m
+    for alpha in protocol.conditions.alphas:
+        for seed in seeds:
+            cond = Condition(road_length_m=roads[seed % len(roads)], alpha=alpha)
+            yield draw_trial(protocol, np.random.default_rng(1000 * seed + int(alpha * 10)), 1, False, cond)
+
+
+def _play(protocol, model, world, spec, human: str, reflex: bool, safety_mode: str = "viable"):
+    driver = make_driver(human, protocol, reflex=reflex)
+    robot = PlannerRobot(protocol, spec.alpha, safety_mode=safety_mode)
+    result, _ = run_trial(protocol, spec, world, driver, robot)
+    return result
+
+
+def test_a_human_who_holds_no_key_is_never_touched_kinematic(protocol, model):
+    world = KinematicWorld(model)
+    results = [_play(protocol, model, world, spec, "keep", False) for spec in _trials(protocol, range(8))]
+    assert len(results) == 8 * len(protocol.conditions.alphas)
+    assert [r.outcome for r in results if r.collision] == []
+    # the layer does not make the robot give up: it still merges in most trials above alpha 0
+    merged = [r.robot.success for r, spec in zip(results, _trials(protocol, range(8)), strict=True) if spec.alpha > 0]
+    assert np.mean(merged) > 0.8
+
+
+def test_a_human_who_holds_no_key_is_never_touched_sumo(protocol, model, sumo):
+    results = [_play(protocol, model, sumo, spec, "keep", False) for spec in _trials(protocol, range(3))]
+    assert len(results) == 3 * len(protocol.conditions.alphas)
+    assert [r.outcome for r in results if r.collision] == []
+
+
+@pytest.mark.parametrize("reflex", [True, False])
+@pytest.mark.parametrize("human", ["gap", "selfish", "collaborative", "merge"])
+def test_driver_models_meet_no_robot_caused_collision_kinematic(protocol, model, human, reflex):
+    world = KinematicWorld(model)
+    results = [_play(protocol, model, world, spec, human, reflex) for spec in _trials(protocol, range(2))]
+    causes = [r.collision_cause for r in results if r.collision]
+    assert all(c is not None for c in causes)  # every collision is attributed
+    assert [c for c in causes if c in ("robot", "both")] == []
+
+
+def test_gap_drivers_meet_no_robot_caused_collision_sumo(protocol, model, sumo):
+    results = [_play(protocol, model, sumo, spec, "gap", True) for spec in _trials(protocol, range(2))]
+    assert [r.collision_cause for r in results if r.collision_cause in ("robot", "both")] == []
+
+
+def test_without_the_layer_the_published_planner_does_drive_into_a_passive_human(protocol, model):
+    # The reason for the layer, kept as a test: safety = "none" is the planner as published.
+    world = KinematicWorld(model)
+    specs = [s for s in _trials(protocol, range(4)) if s.alpha >= 0.6]
+    results = [_play(protocol, model, world, spec, "keep", False, safety_mode="none") for spec in specs]
+    caused = [r.collision_cause for r in results if r.collision]
+    assert len(caused) >= len(results) // 2 and set(caused) <= {"robot", "both"}
