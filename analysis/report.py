@@ -54,6 +54,20 @@ class ReportContent:
     warnings: list[str] = field(default_factory=list)
 
 
+def simulated_only(study: AnalysedStudy) -> int:
+    """How many trials the exclusion of simulated data removed when they were all there was to analyse
+    (every trial simulated, e.g. a pilot with `merge-study virtual-study`); 0 otherwise."""
+    if study.n_trials or study.include_simulated:
+        return 0
+    return next((step.trials for step in study.exclusions if step.rule == "simulated"), 0)
+
+
+SIMULATED_ONLY = ("No trial analysed: all {n} trials left after the earlier exclusions are simulated (virtual "
+                  "study or session bots), which the protocol's exclusion rules leave out. To analyse them, add "
+                  "--include-simulated to merge-study report (on the admin page: the report with simulated "
+                  "data).")
+
+
 def default_trajectories(study: AnalysedStudy, protocol: Protocol) -> list[tuple[str, int]]:
     """One trial per selfishness factor, with ticks: the first (by participant, index) in which both agents
     succeeded, else the first that completed, else the first."""
@@ -415,6 +429,9 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
                  f'{_e(content.protocol_source or protocol.study.name)}. Generated {_e(st["meta"]["generated_at"])}. '
                  f"Alphas: {_e(', '.join(f'{x:g}' for x in st['meta']['alphas']))}. Significance level "
                  f"{content.level:g}.</p>")
+
+    if n_sim := simulated_only(study):
+        parts.append(f'<p class="warn" id="simulated-only">{_e(SIMULATED_ONLY.format(n=n_sim))}</p>')
 
     parts.append("<h2 id=\"data\">Participants, trials and exclusions</h2>")
     parts.append(_exclusions_html(study))

@@ -10,6 +10,7 @@ Every function returns a plain dict that goes into stats.json as it is: `status`
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from collections.abc import Mapping, Sequence
@@ -40,6 +41,18 @@ def _constant(v: np.ndarray) -> bool:
     return len(v) == 0 or float(np.ptp(v)) == 0.0
 
 
+@contextlib.contextmanager
+def _exact_zero_variance(groups: Sequence[np.ndarray]):
+    """scipy warns of "precision loss ... catastrophic cancellation" for a sample whose values are all
+    equal: their float mean is rounded, so the computed variance is about 1e-32 instead of 0, which is
+    harmless here. Only that warning is silenced, and only when a group is exactly constant."""
+    with warnings.catch_warnings():
+        if any(_constant(v) for v in groups):
+            warnings.filterwarnings("ignore", message="Precision loss occurred in moment calculation",
+                                    category=RuntimeWarning)
+        yield
+
+
 def _not_computed(reason: str, keys: Sequence[str], **extra) -> dict:
     return {"status": NOT_COMPUTED, "reason": reason, **{k: None for k in keys}, **extra}
 
@@ -59,7 +72,8 @@ def ttest(a, b, *, equal_var: bool = True) -> dict:
     if _constant(a) and _constant(b):
         return _not_computed("no variance: all values in each group are equal", TTEST_KEYS, **base,
                              mean1=float(a.mean()), mean2=float(b.mean()))
-    res = stats.ttest_ind(a, b, equal_var=equal_var)
+    with _exact_zero_variance((a, b)):
+        res = stats.ttest_ind(a, b, equal_var=equal_var)
     if not np.isfinite(res.statistic):
         return _not_computed("the test statistic is not finite", TTEST_KEYS, **base)
     ci = res.confidence_interval(0.95)
@@ -102,7 +116,8 @@ def one_way_anova(groups: Mapping[str, Sequence[float]], *, welch: bool = False)
         res = anova_oneway(list(used.values()), use_var="unequal", welch_correction=True)
         f_value, df1, df2, p = res.statistic, res.df_num, res.df_denom, res.pvalue
     else:
-        res = stats.f_oneway(*used.values())
+        with _exact_zero_variance(list(used.values())):
+            res = stats.f_oneway(*used.values())
         f_value, df1, df2, p = res.statistic, k - 1, n_total - k, res.pvalue
     if not np.isfinite(f_value):
         return _not_computed("the F statistic is not finite", ANOVA_KEYS, **base)

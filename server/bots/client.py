@@ -103,25 +103,6 @@ def split_url(url: str) -> tuple[str, str | None, str | None]:
     return base, None, None
 
 
-def default_study_link(db_url: str | None = None) -> str:
-    """The study-wide link of the server's default study (its oldest open study), read from the
-    server's database (default: the server's settings): what `merge-study serve` prints."""
-    from sqlalchemy import select
-
-    from server.db import Database
-    from server.db.models import Study
-
-    db = Database(db_url)
-    try:
-        with db.session() as s:
-            link = s.scalar(select(Study.study_link_token).where(Study.status == "open").order_by(Study.id).limit(1))
-    finally:
-        db.dispose()
-    if link is None:
-        raise BotError(f"no open study in {db.url}; give --study-link or --token")
-    return link
-
-
 def _car(d: dict | None) -> CarState | None:
     return None if d is None else CarState(float(d["y"]), float(d["x"]), float(d["v"]))
 

@@ -131,8 +131,9 @@ def prepare(db: Database, protocol: Protocol | None, *, participants: int, human
             if protocol is None:
                 raise VirtualStudyError("a new study needs a protocol")
             # closed: a virtual study takes no people through its link
-            study = queries.create_study(s, protocol, seed=seed, name=f"virtual study (seed {seed}, {human.model})",
-                                         status="closed")
+            reflex = "reflex on" if human.params.get("reflex") else "reflex off"
+            study = queries.create_study(s, protocol, seed=seed, status="closed",
+                                         name=f"virtual study (seed {seed}, {human.model}, {reflex})")
             first = 0
         else:
             study = queries.study_by_id(s, study_id)
@@ -256,6 +257,7 @@ class VirtualStudyResult:
     seconds: float  # wall-clock time of the runs [s]
     jobs: int
     cpu_seconds: float = 0.0  # CPU time of the workers running participants [s]
+    human_params: dict = field(default_factory=dict)  # every parameter of the driver model, defaults too
 
     @property
     def trials_per_s(self) -> float:
@@ -276,7 +278,7 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
     `on_progress(done, total)` is called in this process after every trial (total counts trials).
     """
     jobs = max(1, min(int(jobs or os.cpu_count() or 1), participants))
-    human.make(protocol or _study_protocol(db_url, study_id))  # refuse bad parameters before any work
+    human_params = human.make(protocol or _study_protocol(db_url, study_id)).params()  # refuses bad ones early
     db = Database(db_url)
     try:
         db.upgrade()
@@ -317,7 +319,7 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
         outcomes.update(summary["outcomes"])
     return VirtualStudyResult(study_id=sid, participant_ids=ids, trials=sum(outcomes.values()),
                               outcomes=dict(outcomes), seconds=time.perf_counter() - start, jobs=jobs,
-                              cpu_seconds=sum(x["cpu_s"] for x in summaries))
+                              cpu_seconds=sum(x["cpu_s"] for x in summaries), human_params=human_params)
 
 
 def _study_protocol(db_url: str, study_id: int | None) -> Protocol:

@@ -41,7 +41,7 @@ def report(
     # maps `analysis` as a namespace package, whose __init__ is then never run.
     from analysis.exclusions import apply_exclusions
     from analysis.load import ExportError, export_protocol, load_export
-    from analysis.report import write_report
+    from analysis.report import simulated_only, write_report
     from study_protocol import ProtocolError, load_protocol
 
     if (db is None) == (export_dir is None):
@@ -75,5 +75,26 @@ def report(
     except (ProtocolError, ExportError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if n_sim := simulated_only(study):
+        again = report_command(db=db, export_dir=export_dir, study_id=study_id, out=out, include_simulated=True)
+        typer.echo(f"No trial analysed: all {n_sim} trials are simulated, which the protocol's exclusion rules "
+                   f"leave out; to analyse them: {again}")
     typer.echo(f"{study.n_trials} trials of {study.n_participants} participants analysed; "
                f"report: {paths['report']}")
+
+
+def report_command(*, db: str | None = None, export_dir: Path | None = None, study_id: int | None = None,
+                   out: Path | str = "report", include_simulated: bool = False) -> str:
+    """The `merge-study report` command line that reads this data (for hints)."""
+    import shlex
+
+    from server.db.engine import command_url
+
+    words = ["merge-study", "report"]
+    words += ["--db", command_url(db)] if db is not None else ["--export", str(export_dir)]
+    if study_id is not None:
+        words += ["--study-id", str(study_id)]
+    if include_simulated:
+        words.append("--include-simulated")
+    words += ["--out", str(out)]
+    return shlex.join(words)

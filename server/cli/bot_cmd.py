@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -29,6 +30,22 @@ MinSpeedOpt = Annotated[float | None, typer.Option(
 ProtocolOpt = Annotated[Path | None, typer.Option(help="protocol TOML file (default: the paper's)")]
 
 
+class OnOff(StrEnum):
+    on = "on"
+    off = "off"
+
+
+ReflexOpt = Annotated[OnOff | None, typer.Option(
+    "--reflex", help="brake or steer away when contact is imminent (default on; off: a passive participant)",
+    show_default=False)]
+ReflexTtcOpt = Annotated[float | None, typer.Option(
+    "--reflex-ttc-s", help="the reflex acts below this time to contact, in s (default 1)")]
+
+
+def reflex_value(reflex: OnOff | None) -> bool | None:
+    return None if reflex is None else reflex == OnOff.on
+
+
 def _fail(message: str) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(2)
@@ -49,7 +66,8 @@ def _humans(spec: str, **params) -> list:
     taken = {k for n in names for k in parameters_of(n)}
     unused = sorted(set(given) - taken)
     if unused:
-        raise _fail(f"{', '.join(unused)} is not a parameter of {', '.join(names)}")
+        options = ", ".join("--" + k.replace("_", "-") for k in unused)
+        raise _fail(f"{options} is not a parameter of {', '.join(names)}")
     return [HumanSpec(n, {k: v for k, v in given.items() if k in parameters_of(n)}) for n in names]
 
 
@@ -79,20 +97,19 @@ def bot(
     human: HumanOpt = "collaborative",
     participants: Annotated[int, typer.Option(min=1, help="sessions played at once")] = 1,
     seed: Annotated[int, typer.Option(help="seeds the bots (bot j: derived from seed and j)")] = 0,
-    db: Annotated[str | None, typer.Option(
-        help="the server's database, only to find its default study's link when neither --token nor "
-             "--study-link is given (env MERGE_STUDY_DB_URL)")] = None,
     protocol: ProtocolOpt = None,
     delay_s: DelayOpt = None, noise: NoiseOpt = None, selfishness: SelfishnessOpt = None, horizon: HorizonOpt = None,
     min_gap_m: GapOpt = None, signal_s: SignalOpt = None, min_speed_mps: MinSpeedOpt = None,
+    reflex: ReflexOpt = None, reflex_ttc_s: ReflexTtcOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress lines on stderr")] = False,
 ) -> None:
     """Play whole participant sessions through the server's public HTTP and WebSocket protocol, as the
     participant page does. Prints one JSON line per session; exits 1 if any session failed."""
-    from server.bots.client import BotError, default_study_link, run_bots, split_url
+    from server.bots.client import BotError, run_bots, split_url
 
     humans = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
-                     min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps)
+                     min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
+                     reflex=reflex_value(reflex), reflex_ttc_s=reflex_ttc_s)
     proto = _protocol(protocol)
     _check(humans, proto)
     try:
@@ -104,7 +121,8 @@ def bot(
         if token is not None and study_link is not None:
             raise _fail("give at most one of --token and --study-link")
         if token is None and study_link is None:
-            study_link = default_study_link(db)
+            raise _fail(f"{base} names no study: pass the participant link `merge-study serve` printed, "
+                        f"--url {base}/join/LINK (or --study-link LINK), or one participant's --token TOKEN")
         if token is not None and participants != 1:
             raise _fail("one token plays one session: --participants must be 1 with --token")
         log = None if quiet else (lambda line: typer.echo(line, err=True))
@@ -117,8 +135,10 @@ def bot(
         if isinstance(r, BaseException):
             failed += 1
             typer.echo(json.dumps({"bot": j, "error": f"{type(r).__name__}: {r}"}))
+            typer.echo(f"error: bot {j}: {r}", err=True)
         else:
-            typer.echo(json.dumps({"bot": j, "human": humans[j % len(humans)].model, **r.as_dict()}))
+            h = humans[j % len(humans)]
+            typer.echo(json.dumps({"bot": j, "human": h.model, "params": h.params, **r.as_dict()}))
     if failed:
         raise typer.Exit(1)
 
@@ -137,6 +157,7 @@ def virtual_study(
                                                    "(default: a new study)")] = None,
     delay_s: DelayOpt = None, noise: NoiseOpt = None, selfishness: SelfishnessOpt = None, horizon: HorizonOpt = None,
     min_gap_m: GapOpt = None, signal_s: SignalOpt = None, min_speed_mps: MinSpeedOpt = None,
+    reflex: ReflexOpt = None, reflex_ttc_s: ReflexTtcOpt = None,
     progress: Annotated[bool, typer.Option(help="progress bar on stderr")] = True,
 ) -> None:
     """Run simulated participants through the study's protocol, schedule, flow and storage, in worker
@@ -146,7 +167,8 @@ def virtual_study(
     from server.settings import Settings
 
     humans = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
-                     min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps)
+                     min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
+                     reflex=reflex_value(reflex), reflex_ttc_s=reflex_ttc_s)
     if len(humans) != 1:
         raise _fail("the virtual study takes one --human model")
     if world not in ("sumo", "kinematic"):
@@ -180,5 +202,10 @@ def virtual_study(
             result = run(None)
     except VirtualStudyError as exc:
         raise _fail(str(exc)) from None
-    typer.echo(json.dumps({"db": db_url.rsplit("@", 1)[-1], "human": humans[0].model, "params": humans[0].params,
-                           "world": world, "seed": seed, **result.as_dict()}))
+    from server.cli.analysis_cmd import report_command
+
+    analyse = report_command(db=db_url, study_id=result.study_id, include_simulated=True, out="report")
+    typer.echo(json.dumps({"db": db_url.rsplit("@", 1)[-1], "human": humans[0].model, "params": result.human_params,
+                           "world": world, "seed": seed, **result.as_dict(), "report_command": analyse}))
+    # stderr: stdout is the JSON summary. Simulated participants are analysed only when asked for.
+    typer.echo(f"Analyse it: {analyse}", err=True)

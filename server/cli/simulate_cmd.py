@@ -9,6 +9,18 @@ from typing import Annotated
 import typer
 
 from server.cli import app
+from server.cli.bot_cmd import (
+    DelayOpt,
+    GapOpt,
+    HorizonOpt,
+    MinSpeedOpt,
+    NoiseOpt,
+    ReflexTtcOpt,
+    SelfishnessOpt,
+    SignalOpt,
+    _humans,
+)
+from server.cli.bot_cmd import OnOff as _OnOff
 
 
 @app.command()
@@ -17,18 +29,31 @@ def simulate(
     road: Annotated[float, typer.Option(help="road length [m]; one of the protocol's road lengths")] = 100.0,
     alpha: Annotated[float, typer.Option(help="the robot's selfishness factor, one of the protocol's")] = 0.6,
     seed: Annotated[int, typer.Option(help="seeds the start state and the planner's tie-breaking")] = 7,
-    human: Annotated[str, typer.Option(help="human driver model: keep, merge")] = "keep",
+    human: Annotated[str, typer.Option(
+        help="human driver model: keep, merge, gap, selfish, collaborative (docs/bots.md)")] = "keep",
     ticks: Annotated[bool, typer.Option("--ticks", help="include every tick")] = False,
     protocol: Annotated[Path | None, typer.Option(help="protocol TOML file (default: the paper's)")] = None,
+    delay_s: DelayOpt = None, noise: NoiseOpt = None, selfishness: SelfishnessOpt = None, horizon: HorizonOpt = None,
+    min_gap_m: GapOpt = None, signal_s: SignalOpt = None, min_speed_mps: MinSpeedOpt = None,
+    reflex: Annotated[_OnOff, typer.Option(
+        "--reflex", help="the driver's reflex: brake or steer away when contact is imminent (off: the model "
+                         "itself)")] = _OnOff.off,
+    reflex_ttc_s: ReflexTtcOpt = None,
 ) -> None:
     """Run one trial headless and print the condition, start state, outcome and per-agent results."""
     from server.runtime.headless import simulate_one
     from study_protocol import ProtocolError, load_protocol
 
+    if "," in human:
+        typer.echo("error: simulate takes one --human model", err=True)
+        raise typer.Exit(2)
+    (spec,) = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
+                      min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
+                      reflex=reflex == _OnOff.on, reflex_ttc_s=reflex_ttc_s)
     try:
         proto = load_protocol(protocol)
-        summary = simulate_one(proto, world=world, road=road, alpha=alpha, seed=seed, human=human,
-                               with_ticks=ticks)
+        summary = simulate_one(proto, world=world, road=road, alpha=alpha, seed=seed, human=spec.model,
+                               human_params=spec.params, with_ticks=ticks)
     except (ProtocolError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

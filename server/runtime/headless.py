@@ -28,8 +28,9 @@ def run_trial(protocol: Protocol, spec: TrialSpec, world: World, human: Controll
 
 
 def simulate_one(protocol: Protocol, *, world: str, road: float, alpha: float, seed: int, human: str,
-                 with_ticks: bool = False) -> dict:
-    """The `merge-study simulate` trial: start state drawn from `seed` as the schedule draws it."""
+                 with_ticks: bool = False, human_params: dict | None = None) -> dict:
+    """The `merge-study simulate` trial: start state drawn from `seed` as the schedule draws it; the
+    human driven by the driver model `human` with `human_params` (server/bots/drivers.py)."""
     import dataclasses
 
     import numpy as np
@@ -50,10 +51,11 @@ def simulate_one(protocol: Protocol, *, world: str, road: float, alpha: float, s
                       Condition(road_length_m=road, alpha=alpha))
     spec = dataclasses.replace(spec, seed=seed)  # the command's seed also seeds tie-breaking
     model = TaskModel.from_protocol(protocol)
+    driver = make_driver(human, protocol, **(human_params or {}))
     with make_world(world, model, protocol) as w:
-        result, ticks = run_trial(protocol, spec, w, make_driver(human, model), make_robot(protocol, alpha))
+        result, ticks = run_trial(protocol, spec, w, driver, make_robot(protocol, alpha))
     out = {
-        "world": world, "human_model": human,
+        "world": world, "human_model": human, "human_params": driver.params(),
         "condition": {"road_length_m": road, "alpha": alpha},
         "start": {
             "human": {"lane": spec.human_lane, "speed_mps": spec.human_speed_mps, "goal_lane": spec.human_goal},

@@ -35,6 +35,7 @@ class WorkerHandle:
         self.dead = False
         self.idle_since = time.monotonic()
         self.trials_run = 0
+        self.stop_reason: str | None = None  # why the pool stopped it (None: it was not asked to stop)
         self.on_message: Callable[[object], None] | None = None  # set by the session using it
 
     @property
@@ -84,6 +85,8 @@ class WorkerPool:
             for handle in sorted(self._idle, key=lambda h: h.idle_since)[: max(len(self._idle) - self.size, 0)]:
                 if now - handle.idle_since >= self.idle_timeout_s:
                     self._idle.remove(handle)
+                    handle.stop_reason = (f"idle for {self.idle_timeout_s:g} s beyond the {self.size} kept "
+                                          "started ahead")
                     handle.send(m.Stop())
 
     def _spawn(self) -> WorkerHandle:
@@ -120,8 +123,13 @@ class WorkerPool:
         self._all.discard(handle)
         if handle in self._idle:
             self._idle.remove(handle)
-        if not self._closing:
-            log.warning("worker %s exited (code %s)", handle.pid, handle.process.exitcode)
+        if not self._closing and handle.stop_reason is not None:
+            log.info("worker %s stopped: %s", handle.pid, handle.stop_reason)
+        elif not self._closing:
+            code = handle.process.exitcode
+            how = ("its exit status not known yet" if code is None
+                   else f"killed by signal {-code}" if code < 0 else f"exit code {code}")
+            log.warning("worker %s exited unexpectedly (%s)", handle.pid, how)
             if handle.on_message is not None:
                 handle.on_message(m.Failed(None, "the session worker exited"))
 
@@ -169,4 +177,5 @@ class WorkerPool:
             handle.idle_since = time.monotonic()
             self._idle.append(handle)
         else:
+            handle.stop_reason = handle.stop_reason or "released while the pool closes or after it broke"
             handle.send(m.Stop())

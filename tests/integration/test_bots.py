@@ -42,9 +42,9 @@ def test_three_bots_complete_whole_sessions_at_once(tmp_path):
     assert protocol.schedule.trials == 18 and sorted(protocol.conditions.road_lengths_m) == [100.0, 200.0]
     started = time.monotonic()
     with live_server(tmp_path, protocol=protocol, pool_size=3) as srv:
-        # one bot through the command line, finding the default study's link in the server's database
-        cli = subprocess.Popen([sys.executable, "-m", "server", "bot", "--url", srv.base, "--human", "gap",
-                                "--db", srv.db_url, "--seed", "5", "--quiet"], cwd=REPO, stdout=subprocess.PIPE,
+        # one bot through the command line, given the study link `serve` prints as its --url
+        cli = subprocess.Popen([sys.executable, "-m", "server", "bot", "--url", srv.base + srv.study_link,
+                                "--human", "gap", "--seed", "5", "--quiet"], cwd=REPO, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
         results = asyncio.run(run_bots(srv.base, [HumanSpec("collaborative"), HumanSpec("selfish", {"noise": 0.05})],
                                        study_link=srv.study_link.rsplit("/", 1)[1], seed=11))
