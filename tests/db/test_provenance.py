@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 VERSION = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
 
 
-def _checkout_commit() -> str | None:
+def _git_head() -> str | None:
     """HEAD of this repository by git itself, or None when the tests do not run from a git checkout."""
     if not (REPO / ".git").exists():
         return None
@@ -35,10 +35,19 @@ def _checkout_commit() -> str | None:
                           check=True).stdout.strip()
 
 
+def _checkout_commit() -> str | None:
+    """The commit this test process records (read once per process: a commit made while the tests run
+    does not change it)."""
+    commit = provenance.git_commit()
+    assert (commit is None) == (_git_head() is None)
+    return commit
+
+
 def test_the_running_code_is_named_by_version_and_commit():
+    provenance.git_commit.cache_clear()  # read HEAD now, not when an earlier test first asked
     assert provenance.package_version() == VERSION
-    assert provenance.git_commit() == _checkout_commit()
-    assert provenance.provenance() == {"package": "merge-study", "version": VERSION, "commit": _checkout_commit()}
+    assert provenance.git_commit() == _git_head()
+    assert provenance.provenance() == {"package": "merge-study", "version": VERSION, "commit": _git_head()}
 
 
 def _provenance_of_copy(root: Path, env: dict | None = None) -> dict:
