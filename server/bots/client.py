@@ -103,6 +103,20 @@ def split_url(url: str) -> tuple[str, str | None, str | None]:
     return base, None, None
 
 
+def _page_text(r: httpx.Response) -> str:
+    """A non-JSON error reply in one line: an HTML page's title and message, else its first 200 characters."""
+    import html
+    import re
+
+    text = r.text
+    if "html" in r.headers.get("content-type", ""):
+        title = re.search(r"<title>(.*?)</title>", text, re.S)
+        body = re.search(r"<body[^>]*>(.*)</body>", text, re.S)
+        words = re.sub(r"<[^>]+>", " ", body.group(1)) if body else ""
+        text = " ".join(html.unescape(words).split()) or (html.unescape(title.group(1)) if title else "")
+    return " ".join(text.split())[:200]
+
+
 def _car(d: dict | None) -> CarState | None:
     return None if d is None else CarState(float(d["y"]), float(d["x"]), float(d["v"]))
 
@@ -170,7 +184,7 @@ class SessionBot:
                         pass
                     if not isinstance(detail, dict):
                         detail = {"message": str(detail)}
-                    raise ApiError(r.status_code, detail.get("code"), detail.get("message") or r.text[:200],
+                    raise ApiError(r.status_code, detail.get("code"), detail.get("message") or _page_text(r),
                                    detail.get("step"))
                 problem = f"HTTP {r.status_code}"
             self._log(f"{method} {path}: {problem}; retrying")

@@ -51,13 +51,23 @@ def report(
     try:
         with tempfile.TemporaryDirectory(prefix="merge-study-export-") as tmp:
             if db is not None:
+                from sqlalchemy.exc import SQLAlchemyError
+
+                from server.cli.db_cmd import _one_line, _shown, _url
+                from server.db.engine import sqlite_path
                 from server.db.export import ExportError as DbExportError
                 from server.db.export import export
 
+                url = _url(db)
+                path = sqlite_path(url)
+                if path is not None and not path.is_file():  # the export would create an empty one
+                    raise ExportError(f"no database file at {path.resolve()}")
                 try:
-                    export(db, Path(tmp), study_id=study_id)
+                    export(url, Path(tmp), study_id=study_id)
                 except DbExportError as exc:
                     raise ExportError(f"export from the database failed: {exc}") from None
+                except (SQLAlchemyError, OSError) as exc:
+                    raise ExportError(f"cannot read {_shown(url)}: {_one_line(exc)}") from None
                 source, label = Path(tmp), f"database {db.rsplit('@', 1)[-1]}"
             else:
                 source, label = export_dir, str(export_dir)

@@ -138,7 +138,7 @@ def bot(
             typer.echo(f"error: bot {j}: {r}", err=True)
         else:
             h = humans[j % len(humans)]
-            typer.echo(json.dumps({"bot": j, "human": h.model, "params": h.params, **r.as_dict()}))
+            typer.echo(json.dumps({"bot": j, "human": h.model, "params": h.make(proto).params(), **r.as_dict()}))
     if failed:
         raise typer.Exit(1)
 
@@ -163,8 +163,6 @@ def virtual_study(
     """Run simulated participants through the study's protocol, schedule, flow and storage, in worker
     processes, without the server. Their rows are flagged simulated. Prints a JSON summary."""
     from server.bots.virtual import VirtualStudyError, run_virtual_study
-    from server.db import DatabaseURLError
-    from server.settings import Settings
 
     humans = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
                      min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
@@ -178,10 +176,9 @@ def virtual_study(
     proto = None if study is not None else _protocol(protocol)
     if proto is not None:
         _check(humans, proto)
-    try:
-        db_url = Settings(**({"db_url": db} if db else {})).db_url
-    except (ValueError, DatabaseURLError) as exc:
-        raise _fail(str(exc)) from None
+    from server.cli.db_cmd import _url
+
+    db_url = _url(db)
     jobs = jobs or os.cpu_count() or 1
 
     def run(on_progress):

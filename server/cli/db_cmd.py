@@ -42,9 +42,20 @@ def _url(db: str | None) -> str:
     try:
         return normalise_url(db) if db is not None else Settings().db_url
     except ValidationError as exc:
-        raise _fail(f"MERGE_STUDY_DB_URL: {exc.errors()[0]['msg']}") from None
+        raise _fail(f"MERGE_STUDY_DB_URL: {settings_error(exc)}") from None
     except DatabaseURLError as exc:
         raise _fail(str(exc)) from None
+
+
+def settings_error(exc: Exception) -> str:
+    """One line for a settings error (pydantic's message spans several lines)."""
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError) and exc.errors():
+        e = exc.errors()[0]
+        where = ".".join(str(p) for p in e["loc"])
+        return f"{where}: {e['msg'].removeprefix('Value error, ')}" if where else e["msg"]
+    return " ".join(str(exc).split())
 
 
 def _shown(url: str) -> str:
@@ -93,7 +104,7 @@ def export(
     url = _url(db)
     path = sqlite_path(url)
     if path is not None and not path.exists():
-        raise _fail(f"no database file at {path}")
+        raise _fail(f"no database file at {path.resolve()}")
     database = None
     try:
         database = Database(url)

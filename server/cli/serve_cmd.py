@@ -31,7 +31,9 @@ def serve(
     try:
         settings = Settings(**overrides)
     except (ValueError, DatabaseURLError) as exc:
-        typer.echo(f"error: {exc}", err=True)
+        from server.cli.db_cmd import settings_error
+
+        typer.echo(f"error: {settings_error(exc)}", err=True)
         raise typer.Exit(2) from None
     if world not in ("sumo", "kinematic"):
         typer.echo("error: --world must be sumo or kinematic", err=True)
