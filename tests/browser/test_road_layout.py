@@ -164,3 +164,45 @@ def test_the_road_view_uses_the_window(browser, tmp_path):
         column = _near(shot[:, left:right], ASPHALT, 6)
         assert column[:20].any() and column[-20:].any(), "the road does not run up the screen"
         assert errors == []
+
+
+CAMERA_SCRIPT = """async ([roadM]) => {
+  const { RoadView } = await import('/web/common/road.js');
+  const canvas = document.createElement('canvas');
+  canvas.style.cssText = 'position:fixed;left:0;top:0;width:1280px;height:600px';
+  document.body.append(canvas);
+  const view = new RoadView(canvas, {road: {length_m: roadM, lanes: 2, lane_width_m: 4},
+                                     car: {length_m: 5, width_m: 1.8},
+                                     human: {colour: '#f2f2f2', goal_lane: 1}, robot: {colour: '#1f77b4', goal_lane: 0}});
+  const car = (y, lane) => ({y, x: 2 + 4 * lane, v: 15, lane});
+  const frame = (tick, human, robot) => ({type: 'frame', tick, t: tick * 0.2, human, robot, robot_signal: null,
+                                          distance_to_end_m: 0});
+  const out = {};
+  let now = 1000;
+  const draw = (f) => { now += 16; view.draw(f, f, 1, {nowMs: now}); return {...view.metrics}; };
+  out.start = draw(frame(0, car(0, 0), car(0, 1)));
+  out.nearEnd = draw(frame(1, car(roadM - 10, 0), car(roadM - 40, 1)));
+  // the participant's car has left; the other car is 40 m behind the end, out of the picture before
+  let last;
+  for (let i = 0; i < 120; i++) last = draw(frame(2, null, car(roadM - 40, 1)));
+  out.otherCar = last;
+  out.bothGone = draw(frame(3, null, null));
+  return out;
+}"""
+
+
+def test_the_camera_shows_the_end_and_then_the_other_car(browser, tmp_path):
+    road_m = 200.0
+    with live_server(tmp_path, pool_size=0, world="kinematic") as server:
+        page = browser.new_page(viewport={"width": 1280, "height": 720})
+        page.goto(server.base + "/admin/login")
+        m = page.evaluate(CAMERA_SCRIPT, [road_m])
+        page.close()
+    assert m["start"]["layout"] == "landscape" and m["start"]["camera"] == "human"
+    assert (m["start"]["aheadM"], m["start"]["behindM"]) == (pytest.approx(75), pytest.approx(25))
+    # 10 m before the end the camera has stopped: the end is in view, not 75 m of grass beyond it
+    near = m["nearEnd"]
+    assert near["camera"] == "human" and near["aheadM"] < 30 and near["aheadM"] >= 10 + 2.5
+    # once the participant's car has left the road, the camera goes over to the other car (no empty road)
+    assert m["otherCar"]["camera"] == "robot" and m["otherCar"]["behindM"] >= 20
+    assert m["bothGone"]["camera"] == "none"

@@ -12,7 +12,7 @@
 // shows LANDSCAPE_VIEW.behindM behind and aheadM ahead of the followed car; on a portrait canvas it runs
 // bottom to top with PORTRAIT_VIEW. Everything is drawn in a "portrait" frame (y up, x right to
 // left) and, in landscape, turned a quarter turn clockwise by the canvas transform; text is drawn
-// upright. After each draw, `metrics` (and the canvas's data-* attributes) say what was computed:
+// upright. Near the end of the road the camera stops with the end in view. After each draw, `metrics` (and the canvas's data-* attributes) say what was computed:
 // layout, pixels per metre, the car's length in pixels, metres visible ahead of and behind the car.
 
 const BLINK_HZ = 1.5; // indicator blink rate [Hz]
@@ -26,6 +26,7 @@ export const INDICATOR_COLOUR = "#ffe066";
 /** Metres of road visible behind and ahead of the followed car's centre, per layout. */
 export const LANDSCAPE_VIEW = { behindM: 25, aheadM: 75 };
 export const PORTRAIT_VIEW = { behindM: 20, aheadM: 30 };
+const END_MARGIN_M = 12; // metres beyond the end of the road the following camera shows at most
 const CAMERA_GLIDE_S = 0.25; // time constant of the camera moving over to the other car [s]
 
 const COLOURS = {
@@ -354,7 +355,9 @@ export class RoadView {
         this.gliding = false;
       }
     }
-    const bottomY = this.cameraY - anchor * viewLengthM;
+    // Near the end the camera stops with the end of the road (and its barrier) in view, rather than
+    // showing grass beyond it: the cars then drive on towards the far edge and leave at the end.
+    const bottomY = Math.min(this.cameraY - anchor * viewLengthM, lengthM + END_MARGIN_M - viewLengthM);
     return this._view(w, h, scale, bottomY, name);
   }
 

@@ -71,7 +71,7 @@ export async function render(root, [trialId], ctx) {
       h("h1", { id: "replay-title" }, `Trial #${t.trial_id}`, t.practice ? [" ", badge("practice")] : null),
       h("p", { class: "muted", id: "replay-subtitle" }, "participant ",
         h("span", { class: "mono", title: t.public_id }, shortId(t.public_id)), t.label ? ` (${t.label})` : "",
-        ` · trial index ${t.index} of the schedule (0: the first)`),
+        ` · trial index ${t.index} in their schedule`),
       outcomeBadge(t.outcome),
       h("div", { class: "actions" },
         h("a", { class: "btn", href: `#/studies/${t.study_id}/trials?participant=${t.public_id}` }, "This participant's trials"),
