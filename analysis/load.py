@@ -18,7 +18,7 @@ from study_protocol.schema import Protocol
 PARTICIPANT_BOOLS = ("driving_licence", "simulated", "completed")
 TRIAL_BOOLS = ("practice", "simulated", "collision", "human_success", "robot_success")
 RESPONSE_BOOLS = ("practice",)
-TICK_BOOLS = ("collision", "planner_exact")
+TICK_BOOLS = ("collision", "planner_exact", "safety_override")
 
 TRIAL_FLOATS = ("road_length_m", "alpha", "human_merge_time_s", "robot_merge_time_s", "human_reward",
                 "robot_reward", "q1_value", "q2_value", "duration_s", "human_start_speed_mps",

@@ -108,6 +108,10 @@ def failure_row(trials: pd.DataFrame) -> dict:
     c = trials["collision"].astype(bool)
     counts = {"human_failed": int(h.sum()), "robot_failed": int(r.sum()), "both_failed": int((h & r).sum()),
               "collision": int(c.sum())}
+    # who caused each collision (server/sim/attribution.py); exports made before it have no column
+    cause = trials["collision_cause"] if "collision_cause" in trials else pd.Series([None] * n, index=trials.index)
+    for who in ("robot", "human", "both"):
+        counts[f"collision_{who}"] = int((c & (cause == who)).sum())
     row: dict = {"n_trials": n, "n_participants": int(trials["participant_id"].nunique()), **counts}
     for k, v in counts.items():
         row[f"{k}_rate"] = v / n if n else None

@@ -124,7 +124,22 @@ def _meta(study: AnalysedStudy, protocol: Protocol, content: ReportContent) -> d
                         "mismatches": len(content.cross_check["mismatches"]),
                         "without_ticks": content.cross_check["without_ticks"]},
         "provenance": _provenance(study),
+        "safety": _safety_layers(study),
+        "collisions": "a collision ends the trial and is a failure of both agents; collided trials have no "
+                      "merge time and so leave the merge-time tests",
     }
+
+
+_LAYER_WORDS = {"none": "off (the planner as published)", "unrecorded": "not recorded (trials stored before the layer)",
+                "viable": "viable (the robot keeps a way out whatever the human does)",
+                "one-step": "one-step (collision-free for one planner step)"}
+
+
+def _safety_layers(study: AnalysedStudy) -> list[str]:
+    """The safety layers the analysed trials ran with ("unrecorded": trials stored before the layer)."""
+    if "safety" not in study.trials:
+        return ["unrecorded"] if len(study.trials) else []
+    return sorted({str(s) if isinstance(s, str) and s else "unrecorded" for s in study.trials["safety"]})
 
 
 def _provenance(study: AnalysedStudy) -> dict:
@@ -302,14 +317,16 @@ def _by_alpha_table(block: pd.DataFrame) -> str:
 
 
 def _failure_table(block: pd.DataFrame) -> str:
-    header = ["α", "trials", "participants", "human failed", "robot failed", "both failed", "collision"]
+    header = ["α", "trials", "participants", "human failed", "robot failed", "both failed", "collision",
+              "caused by robot / human / both"]
     rows = []
     for r in block.itertuples(index=False):
         r = r._asdict()
         a = "all" if r["alpha"] == ALL else f"{float(r['alpha']):g}"
         cells = [f"{tx.pct(r[f'{k}_rate'])} ({r[k]})" if r["n_trials"] else tx.MISSING
                  for k in ("human_failed", "robot_failed", "both_failed", "collision")]
-        rows.append([a, str(r["n_trials"]), str(r["n_participants"]), *cells])
+        causes = " / ".join(str(r.get(f"collision_{w}", 0)) for w in ("robot", "human", "both"))
+        rows.append([a, str(r["n_trials"]), str(r["n_participants"]), *cells, causes])
     return _table(header, rows, cls="failure-rate")
 
 
@@ -428,7 +445,9 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
     parts.append(f'<p class="note">Data: {_e(study.source or "export")}. Protocol: '
                  f'{_e(content.protocol_source or protocol.study.name)}. Generated {_e(st["meta"]["generated_at"])}. '
                  f"Alphas: {_e(', '.join(f'{x:g}' for x in st['meta']['alphas']))}. Significance level "
-                 f"{content.level:g}.</p>")
+                 f"{content.level:g}. Safety layer over the robot's planner: "
+                 f"{_e(', '.join(_LAYER_WORDS.get(s, s) for s in st['meta']['safety']) or 'not recorded')} "
+                 "(docs/architecture.md).</p>")
 
     if n_sim := simulated_only(study):
         parts.append(f'<p class="warn" id="simulated-only">{_e(SIMULATED_ONLY.format(n=n_sim))}</p>')
@@ -469,7 +488,10 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
     parts.append("<h2 id=\"failure\">Failure rate</h2>")
     parts.append(_failure_table(content.failure_rate[content.failure_rate["road_length_m"] == ALL]))
     parts.append('<p class="note">Share of analysed trials in which the agent did not reach the end of the road in '
-                 "its goal lane (count in brackets); a collision is a failure of both.</p>")
+                 "its goal lane (count in brackets). A collision ends the trial and counts as a failure of both "
+                 "agents; a collided trial has no merge time, so it leaves the merge-time tests. Who caused a "
+                 "collision is the car whose own move closed the last gap the other could not have escaped "
+                 "(docs/task_model.md).</p>")
     parts.append(_img(figs["failure"][0]))
 
     parts.append("<h2 id=\"answers\">Questionnaire</h2>")
