@@ -57,6 +57,14 @@ class WorkerHandle:
             return False
 
 
+def _log_unexpected_exit(process: mp.process.BaseProcess) -> None:
+    process.join(5)
+    code = process.exitcode
+    how = ("still running after its connection closed" if code is None
+           else f"killed by signal {-code}" if code < 0 else f"exit code {code}")
+    log.warning("worker %s exited unexpectedly (%s)", process.pid, how)
+
+
 class WorkerPool:
     def __init__(self, db_url: str, size: int = 2, idle_timeout_s: float = 60.0):
         self.db_url = db_url
@@ -126,10 +134,10 @@ class WorkerPool:
         if not self._closing and handle.stop_reason is not None:
             log.info("worker %s stopped: %s", handle.pid, handle.stop_reason)
         elif not self._closing:
-            code = handle.process.exitcode
-            how = ("its exit status not known yet" if code is None
-                   else f"killed by signal {-code}" if code < 0 else f"exit code {code}")
-            log.warning("worker %s exited unexpectedly (%s)", handle.pid, how)
+            if self._loop is not None:  # its exit status once it is reaped, off the event loop
+                self._loop.run_in_executor(None, _log_unexpected_exit, handle.process)
+            else:
+                _log_unexpected_exit(handle.process)
             if handle.on_message is not None:
                 handle.on_message(m.Failed(None, "the session worker exited"))
 
