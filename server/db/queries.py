@@ -467,6 +467,8 @@ class ConditionCount:
     collision: int
     timeout: int
     aborted: int
+    collision_robot: int = 0  # collisions the robot caused, alone or with the human (server/sim/attribution.py)
+    collision_human: int = 0  # collisions the human alone caused
 
 
 def condition_counts(s: Session, study: Study, *, include_practice: bool = False,
@@ -474,7 +476,9 @@ def condition_counts(s: Session, study: Study, *, include_practice: bool = False
     """Trials per condition of the study's design (zero rows included), road length major."""
     q = (select(Trial.road_length_m, Trial.alpha, func.count(), func.count(Trial.outcome),
                 *(func.sum(case((Trial.outcome == o, 1), else_=0)) for o in ("completed", "collision", "timeout",
-                                                                             "aborted")))
+                                                                             "aborted")),
+                func.sum(case((Trial.collision_cause.in_(("robot", "both")), 1), else_=0)),
+                func.sum(case((Trial.collision_cause == "human", 1), else_=0)))
          .join(Participant).where(Participant.study_id == study.id)
          .group_by(Trial.road_length_m, Trial.alpha))
     if not include_practice:
@@ -484,7 +488,7 @@ def condition_counts(s: Session, study: Study, *, include_practice: bool = False
     found = {(r[0], r[1]): r[2:] for r in s.execute(q)}
     out = []
     for cond in get_protocol(study).conditions.all():
-        c = found.pop((cond.road_length_m, cond.alpha), (0,) * 6)
+        c = found.pop((cond.road_length_m, cond.alpha), (0,) * 8)
         out.append(ConditionCount(cond.road_length_m, cond.alpha, *(int(v or 0) for v in c)))
     for (road, alpha), c in sorted(found.items()):  # e.g. the practice condition, if outside the design
         out.append(ConditionCount(road, alpha, *(int(v or 0) for v in c)))

@@ -155,6 +155,8 @@ class ConditionRow(BaseModel):
     collision: int
     timeout: int
     aborted: int
+    collision_robot: int = 0  # collisions the robot caused (alone or with the human)
+    collision_human: int = 0  # collisions the human alone caused
 
 
 class BalanceOut(BaseModel):
@@ -234,8 +236,10 @@ class TrialRow(BaseModel):
     robot_colour: str
     planner_mode: str
     world: str
+    safety: str | None = None  # the safety layer that ran (None: stored before the layer existed)
     outcome: str | None
     collision: bool | None
+    collision_cause: str | None = None  # robot, human or both
     human_success: bool | None
     robot_success: bool | None
     human_merge_time_s: float | None

@@ -38,8 +38,8 @@ def _row(t: Trial, p: Participant, r: Response | None, protocol: Protocol) -> Tr
     return TrialRow(
         trial_id=t.id, study_id=p.study_id, public_id=p.public_id, label=p.label, simulated=p.simulated,
         index=t.index, practice=t.practice, road_length_m=t.road_length_m, alpha=t.alpha,
-        robot_colour=t.robot_colour, planner_mode=t.planner_mode, world=t.world, outcome=t.outcome,
-        collision=t.collision, human_success=t.human_success, robot_success=t.robot_success,
+        robot_colour=t.robot_colour, planner_mode=t.planner_mode, world=t.world, safety=t.safety,
+        outcome=t.outcome, collision=t.collision, collision_cause=t.collision_cause, human_success=t.human_success, robot_success=t.robot_success,
         human_merge_time_s=t.human_merge_time_s, robot_merge_time_s=t.robot_merge_time_s,
         human_reward=t.human_reward, robot_reward=t.robot_reward, duration_s=t.duration_s,
         answers=_answers(protocol, r), response_time_s=None if r is None else r.response_time_s,

@@ -62,11 +62,11 @@ function conditions(rows, balance) {
         "td",
         {
           class: "cell num",
-          title: r ? `completed ${r.completed}, collision ${r.collision}, timeout ${r.timeout}, aborted ${r.aborted}, running ${r.started - r.ended}` : "",
+          title: r ? `completed ${r.completed}, collision ${r.collision} (caused by the robot ${r.collision_robot}, by the participant ${r.collision_human}), timeout ${r.timeout}, aborted ${r.aborted}, running ${r.started - r.ended}` : "",
         },
         String(n),
         r && (r.collision || r.timeout || r.aborted)
-          ? h("span", { class: "sub" }, [r.collision ? `${r.collision} coll.` : null, r.timeout ? `${r.timeout} t/o` : null, r.aborted ? `${r.aborted} ab.` : null].filter(Boolean).join(" · "))
+          ? h("span", { class: "sub" }, [r.collision ? `${r.collision} coll. (${r.collision_robot} robot)` : null, r.timeout ? `${r.timeout} t/o` : null, r.aborted ? `${r.aborted} ab.` : null].filter(Boolean).join(" · "))
           : null,
       );
       td.style.background = `rgba(31, 95, 191, ${(0.05 + 0.3 * (n / max)).toFixed(3)})`;
