@@ -173,7 +173,8 @@ CAMERA_SCRIPT = """async ([roadM]) => {
   document.body.append(canvas);
   const view = new RoadView(canvas, {road: {length_m: roadM, lanes: 2, lane_width_m: 4},
                                      car: {length_m: 5, width_m: 1.8},
-                                     human: {colour: '#f2f2f2', goal_lane: 1}, robot: {colour: '#1f77b4', goal_lane: 0}});
+                                     human: {colour: '#f2f2f2', goal_lane: 1},
+                                     robot: {colour: '#1f77b4', goal_lane: 0}});
   const car = (y, lane) => ({y, x: 2 + 4 * lane, v: 15, lane});
   const frame = (tick, human, robot) => ({type: 'frame', tick, t: tick * 0.2, human, robot, robot_signal: null,
                                           distance_to_end_m: 0});
