@@ -61,7 +61,7 @@ def report(
                 url = _url(db)
                 path = sqlite_path(url)
                 if path is not None and not path.is_file():  # the export would create an empty one
-                    raise ExportError(f"no database file at {path.resolve()}")
+                    raise ExportError(f"export from the database failed: no database file at {path.resolve()}")
                 try:
                     export(url, Path(tmp), study_id=study_id)
                 except DbExportError as exc:

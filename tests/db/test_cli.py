@@ -110,5 +110,5 @@ def test_export_of_a_database_never_migrated_says_what_to_do(tmp_path):
     path = tmp_path / "old.sqlite"
     sqlite3.connect(path).close()
     _one_line_error(_invoke("export", "--db", f"sqlite:///{path}", "--out", str(tmp_path / "out")),
-                    "run `merge-study migrate` first")
+                    f"run `merge-study migrate --db sqlite:///{path}` first")
     assert not (tmp_path / "out" / "trials.csv").exists()
