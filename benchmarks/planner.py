@@ -65,6 +65,28 @@ def run(params: PlannerParams, cases: list[tuple], mode: str, horizon: int, labe
             "values": np.array(values)}
 
 
+def run_robot(protocol, cases: list[tuple], safety: str, label: str) -> dict:
+    """The robot's whole decision (planner, then the safety layer: its check, and a re-plan over the
+    safe first actions when the optimum is unsafe), as the live worker calls it every tick."""
+    from server.planning.robot import PlannerRobot
+    from server.sim.trial import Observation
+
+    wall, cpu, nodes, values, overrides = [], [], [], [], 0
+    for human, robot, human_goal, robot_goal, alpha in cases:
+        ctl = PlannerRobot(protocol, alpha, safety_mode=safety, seed=0)
+        obs = Observation(t=0.0, me=robot, other=human, my_goal=robot_goal, other_goal=human_goal,
+                          road_length_m=200.0)
+        w0, c0 = time.perf_counter(), time.thread_time()
+        d = ctl.act(obs)
+        cpu.append((time.thread_time() - c0) * 1e3)
+        wall.append((time.perf_counter() - w0) * 1e3)
+        nodes.append(d.info["nodes"])
+        values.append(d.info["value"])
+        overrides += bool(d.info.get("safety_override"))
+    return {"label": label, "wall": np.array(wall), "cpu": np.array(cpu), "nodes": np.array(nodes),
+            "values": np.array(values), "overrides": overrides}
+
+
 def _row(r: dict) -> str:
     w, c, n = r["wall"], r["cpu"], r["nodes"]
     return (f"| {r['label']:<16} | {np.percentile(w, 50):8.2f} | {np.percentile(w, 99):8.2f} | {w.max():9.2f} "
@@ -108,6 +130,8 @@ def main() -> None:
     if not args.no_paper:
         runs.append(run(params, cases, "paper", args.horizon, f"paper N={args.horizon}"))
     runs.append(run(params, cases, "exact", args.long_horizon, f"exact N={args.long_horizon}"))
+    layers = [run_robot(protocol, cases, s, f"robot {s} N={args.horizon}") for s in ("none", "one-step", "viable")]
+    runs += layers
     print()
     print("| mode             | p50 [ms] | p99 [ms] |  max [ms] | cpu p50  | cpu p99  "
           "| nodes 50 | nodes 99 | nodes mx |")
@@ -122,6 +146,8 @@ def main() -> None:
         within = int((runs[1]["wall"] <= params.budget_s * 1e3).sum())
         print(f"paper mode finished within the protocol's budget ({params.budget_s:g} s) on {within}/{len(cases)} "
               "states; with the budget, the others return the best plan found so far, unproven")
+    for r in layers[1:]:
+        print(f"{r['label']}: the layer overrode the optimum on {r['overrides']}/{len(cases)} states")
     print("nodes: exact counts joint node pairs generated plus greedy completions evaluated; "
           "paper counts joint nodes expanded")
 

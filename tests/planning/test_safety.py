@@ -133,3 +133,49 @@ def test_an_override_is_in_the_tick_record(protocol, model):
 def test_unknown_safety_mode_is_refused(protocol):
     with pytest.raises(ValueError, match="unknown safety mode"):
         PlannerRobot(protocol, 0.5, safety_mode="sometimes")
+
+
+def test_the_search_restricted_to_safe_first_actions_equals_brute_force(params):
+    # The layer's re-plan: the optimum over a subset of first robot actions, exact in both modes.
+    from conftest import random_state
+
+    from server.planning.brute import joint_plan_values
+    from server.planning.planner import plan
+
+    rng = np.random.default_rng(77)
+    for _ in range(60):
+        human, robot, hg, rg, alpha = random_state(params.model, rng)
+        horizon = int(rng.integers(2, 4))
+        mask = rng.random(5) < 0.5
+        mask &= params.model.allowed_mask_arrays(np.float64(robot.x))
+        if not mask.any():
+            continue
+        values, _, first_r = joint_plan_values(params.model, human, robot, hg, rg, alpha, horizon)
+        best_leaf = values.max(axis=0)
+        keep = mask[first_r]
+        best = float(best_leaf[keep].max())
+        optimal = tuple(sorted({Action(int(a)) for a in first_r[keep & (best_leaf >= best - 1e-9)]}))
+        for mode in ("exact", "paper"):
+            res = plan(params, human, robot, hg, rg, alpha, horizon=horizon, mode=mode, first_mask=mask)
+            assert res.value == pytest.approx(best, abs=1e-9), (mode, human, robot, alpha, mask)
+            assert set(res.optimal_robot_actions) <= set(optimal) and res.robot_action in optimal
+            if mode == "exact":
+                assert res.optimal_robot_actions == optimal
+
+
+def test_with_safety_none_the_robot_drives_the_fixtures_optimum(protocol):
+    # The optimiser is unchanged: the robot without a layer drives an optimal first action of the
+    # independent fixtures, as the planner returns it.
+    from dataclasses import replace
+
+    from tests.conftest import read_jsonl
+
+    for case in read_jsonl("planner_cases.jsonl"):
+        ctl = PlannerRobot(protocol, case["alpha"], safety_mode="none", seed=3)
+        ctl.params = replace(ctl.params, horizon=case["horizon"])
+        obs = Observation(t=0.0, me=CarState(*case["robot"]), other=CarState(*case["human"]),
+                          my_goal=case["robot_goal"], other_goal=case["human_goal"], road_length_m=200.0)
+        d = ctl.act(obs)
+        assert d.action.label in case["optimal_robot_actions"]
+        assert d.info["value"] == pytest.approx(case["value"], abs=1e-6)
+        assert d.info["safety"] == "none" and d.info["safety_override"] is None
