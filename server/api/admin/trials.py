@@ -20,7 +20,7 @@ router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRout
 
 TICK_COLUMNS = ("tick", "t", "human_y", "human_x", "human_v", "human_lane", "robot_y", "robot_x", "robot_v",
                 "robot_lane", "human_action", "robot_action", "keys", "human_reward", "robot_reward", "collision",
-                "planner_elapsed_ms")
+                "planner_elapsed_ms", "safety_override", "safety_rejected")
 
 
 def _answers(protocol: Protocol, response: Response | None) -> list[AnswerOut]:
