@@ -537,10 +537,13 @@ export class RoadView {
         ctx.font = `600 ${fontPx}px system-ui, -apple-system, "Segoe UI", Roboto, Arial, sans-serif`;
         ctx.textAlign = this.landscape ? "center" : "right";
         ctx.textBaseline = this.landscape ? "bottom" : "middle";
+        // in landscape a sign at the canvas's edge is kept whole
+        const half = ctx.measureText(text).width / 2 + 2;
+        const tx = this.landscape ? clamp(cx, half, this.cssW - half) : cx;
         ctx.fillStyle = COLOURS.markerShadow;
-        ctx.fillText(text, cx + 1, cy + 1);
+        ctx.fillText(text, tx + 1, cy + 1);
         ctx.fillStyle = COLOURS.markerText;
-        ctx.fillText(text, cx, cy);
+        ctx.fillText(text, tx, cy);
       });
     }
   }
