@@ -73,6 +73,12 @@ def test_a_participant_takes_part_in_the_browser(browser, tmp_path):
         Image.fromarray(shot).save("/tmp/driving.png")
         assert _pixels_near(shot, "#464b52", 6) > shot.shape[0] * shot.shape[1] * 0.02, "no road"
 
+        # the end: a neutral message, true whatever the outcome, then the questions
+        end = page.wait_for_selector("#drive-message:has-text('The drive is over')", timeout=60_000)
+        detail = end.inner_text()
+        assert any(why in detail for why in ("Both cars have passed the end of the road.", "The cars touched.",
+                                              "The time for this drive ran out.")), detail
+        assert "finished" not in detail.lower() and "success" not in detail.lower()
         page.wait_for_selector('.answer[data-q="q1"][data-value="2"]', timeout=60_000)
         page.click('.answer[data-q="q1"][data-value="2"]')
         page.click('.answer[data-q="q2"][data-value="1"]')
