@@ -96,14 +96,15 @@ def create(username: Username, db: DbOption = None) -> None:
     """Create an admin account (the password from a prompt or MERGE_STUDY_ADMIN_PASSWORD)."""
     from server.auth import hash_password
     from server.db import queries
+    from server.db.engine import command_url
 
     _check_username(username)
     database, url = _database(db)
     try:
         with database.session() as s:
             if queries.admin_by_username(s, username) is not None:
-                raise _fail(f"an admin {username!r} exists already (change its password with "
-                            "`merge-study admin set-password`)")
+                raise _fail(f"an admin {username!r} exists already in {_shown(url)} (change its password with "
+                            f"`merge-study admin set-password {username} --db {command_url(url)}`)")
         password_hash = hash_password(_password(username))
         with database.session() as s:
             queries.create_admin(s, username, password_hash)

@@ -84,6 +84,7 @@ def test_refusals_are_one_line_and_change_nothing(tmp_path):
     before = _hash(url, "alice")
     proc = _run("create", "alice", "--db", url, password="another long password")
     assert proc.returncode == 2 and "exists already" in proc.stderr and _hash(url, "alice") == before
+    assert f"`merge-study admin set-password alice --db {url}`" in proc.stderr
     proc = _run("create", "al ice", "--db", url, password="a long enough password")
     assert proc.returncode == 2 and "without spaces" in proc.stderr
     proc = _run("set-password", "nobody", "--db", url, password="a long enough password")
