@@ -348,7 +348,7 @@ class DriveSession {
       this._showMessage(
         "You have passed the end of the road",
         "quiet",
-        frame.robot ? "The drive ends when the other car has passed it too." : "The drive ends in a moment.",
+        frame.robot ? "The drive goes on until the other car has passed it too, or the time is up." : "The drive ends in a moment.",
       );
     }
     if (this.countdownTick != null && frame.tick > this.countdownTick) this._go();
