@@ -36,7 +36,7 @@ function participants(rows) {
         h("td", { class: "mono" }, p.external_id ?? "–"),
         h("td", {}, badge(p.status, STATUS_KIND[p.status] ?? "info"),
           p.live ? [" ", h("a", { href: `#/live/${p.public_id}` }, "watch")] : null),
-        h("td", {}, progress(p)),
+        h("td", {}, p.step === "screened_out" ? h("span", { class: "muted" }, "none (not eligible)") : progress(p)),
         h("td", { class: "num" }, String(p.responses)),
         h("td", { title: when(p.last_seen_at, true) }, ago(p.last_seen_at)),
         h("td", {}, when(p.created_at)),
