@@ -117,6 +117,19 @@ def begin_trial(s: Session, p: Participant, *, planner_mode: str, world: str, sa
     return queries.start_trial(s, p, current_spec(p), planner_mode=planner_mode, world=world, safety=safety)
 
 
+def end_trial(s: Session, trial_id: int, result=None, *, outcome: str | None = None,
+              reason: str = "") -> Trial:
+    """Store a trial's end and move its participant on, in the caller's one transaction: whoever
+    stores an outcome (the worker, the relay, start-up recovery) moves the step with it, so a crash
+    can never leave a participant at a trial that has ended."""
+    trial = queries.finish_trial(s, trial_id, result, outcome=outcome)
+    p = trial.participant
+    if trial.outcome == "aborted" and p.step == TRIAL and p.current_trial_index == trial.index:
+        queries.log_event(s, p, "abort", reason, trial=trial)
+    trial_over(s, p, trial.index, trial.outcome)
+    return trial
+
+
 def trial_over(s: Session, p: Participant, trial_index: int, outcome: str) -> None:
     """The worker stored the trial's end: ask the questions, or skip them for an aborted trial."""
     if p.step != TRIAL or p.current_trial_index != trial_index:
@@ -177,14 +190,18 @@ def _completion_code(prefix: str = COMPLETED_PREFIX) -> str:
 
 def abandon_open_trials(s: Session) -> int:
     """After a server restart: trials that never ended are kept and marked aborted, and their
-    participants moved on, as a dropped connection past the grace period would be."""
+    participants moved on, as a dropped connection past the grace period would be; a participant
+    whose current trial already has an outcome (stored by a run that died before moving the step)
+    is moved on too. Returns how many participants were repaired."""
     open_trials = s.scalars(select(Trial).where(Trial.outcome.is_(None))).all()
     for trial in open_trials:
-        queries.finish_trial(s, trial.id, None, outcome="aborted")
-        p = trial.participant
-        queries.log_event(s, p, "abort", "server restarted during the trial", trial=trial)
-        trial_over(s, p, trial.index, "aborted")
-    return len(open_trials)
+        end_trial(s, trial.id, None, outcome="aborted", reason="server restarted during the trial")
+    stuck = s.scalars(select(Trial).join(Participant, Participant.id == Trial.participant_id)
+                      .where(Participant.step == TRIAL, Trial.index == Participant.current_trial_index,
+                             Trial.outcome.is_not(None))).all()
+    for trial in stuck:
+        trial_over(s, trial.participant, trial.index, trial.outcome)
+    return len(open_trials) + len(stuck)
 
 
 # --- the state the page renders -----------------------------------------------------------------

@@ -114,11 +114,14 @@ class SessionManager:
             protocol = flow.protocol_of(p)
             trial = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world,
                                      safety=protocol.planner.safety)
-            if trial.outcome is not None:  # ended but the step did not move (a crash in between)
-                flow.trial_over(s, p, trial.index, trial.outcome)
-                raise flow.FlowError(409, "wrong_step", f"not driving now: step is {p.step}", p.step)
-            queries.log_event(s, p, "connect", trial=trial)
-            return p.id, p.public_id, trial.id, flow.current_spec(p), protocol
+            if trial.outcome is None:
+                queries.log_event(s, p, "connect", trial=trial)
+                return p.id, p.public_id, trial.id, flow.current_spec(p), protocol
+            # ended but the step did not move (a database from before end_trial): repair it, and
+            # commit the repair before refusing the socket
+            flow.trial_over(s, p, trial.index, trial.outcome)
+            step = p.step
+        raise flow.FlowError(409, "wrong_step", f"not driving now: step is {step}", step)
 
     def _event(self, participant_id: int, kind: str, detail: str = "", trial_id: int | None = None) -> None:
         with self.db.session() as s:
@@ -127,15 +130,15 @@ class SessionManager:
             queries.log_event(s, p, kind, detail, trial=trial)
 
     def _ended(self, lt: LiveTrial, outcome: str) -> str:
+        """The participant's step after the trial: the worker stored the end and moved the step in
+        one transaction; if it died first, the end (aborted) and the step are stored here, together."""
         with self.db.session() as s:
             p = s.get(Participant, lt.participant_id)
             trial = s.get(Trial, lt.trial_id)
             if trial.outcome is None:  # the worker died before it could store the end
-                queries.finish_trial(s, lt.trial_id, None, outcome="aborted")
-                outcome = "aborted"
-            if outcome == "aborted":
-                queries.log_event(s, p, "abort", trial=trial)
-            flow.trial_over(s, p, lt.spec.index, outcome)
+                flow.end_trial(s, lt.trial_id, None, outcome="aborted", reason="the session worker stopped")
+            else:
+                flow.trial_over(s, p, trial.index, trial.outcome)  # a no-op unless the step lags
             return p.step
 
     # --- the socket's side ------------------------------------------------------------------------

@@ -6,14 +6,18 @@ libsumo holds one simulation per process, so each running trial has a worker pro
   2. robot action = planner(current state)
   3. step the world with both actions; read back positions, lanes, collisions
   4. append the tick to the trial's record; send a frame to the relay
-  5. flush the record to storage at least once a second and at the trial's end
-Ticks are scheduled on a fixed grid (start + k * dt) so lateness never accumulates into drift.
+  5. hand the tick to the worker's writer thread (TickWriter), which stores it within a second
+Ticks are scheduled on a fixed grid (start + k * dt) so lateness never accumulates into drift. The
+loop never waits on the database: a busy database delays the writer, not the drive. Ticks unstored
+for longer than STORE_BOUND_S stop the drive (stored as aborted once the database answers); the
+trial's end is stored, with the participant's next step, before it is reported.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 import traceback
 from multiprocessing.connection import Connection
@@ -28,6 +32,12 @@ from study_protocol.loader import protocol_from_json, protocol_hash
 log = logging.getLogger("merge_study.worker")
 
 FLUSH_EVERY_S = 1.0
+# A drive stops (stored as aborted) when its oldest unstored tick is this old: the database has been
+# unavailable far longer than a lock or a fail-over should take [s]
+STORE_BOUND_S = float(os.environ.get("MERGE_STUDY_STORE_BOUND_S", "10"))
+# How long a worker waits for the database to store a trial's end before it gives the trial up [s]
+END_BOUND_S = float(os.environ.get("MERGE_STUDY_END_BOUND_S", "120"))
+RETRY_S = 0.5
 # Of each tick, this much is kept for everything but the planner (SUMO, recording, sending), so that
 # the paper's anytime planner, whose budget is one whole step, cannot make the 5 Hz loop drift.
 TICK_RESERVE_S = 0.03
@@ -56,7 +66,128 @@ def frame_data(model: TaskModel, tick: Tick, robot_goal: int, road_length_m: flo
     }
 
 
+class TickWriter:
+    """The worker's storage, off the 5 Hz loop: `add` hands a tick over and returns at once; a
+    thread stores what was handed over at least every `every_s` (one transaction per batch) and
+    retries a batch the database refused, keeping it, so nothing handed over is dropped. `end`
+    queues the trial's end after its last ticks (stored with them, in one transaction, together
+    with the participant's next step) and waits until it is stored."""
+
+    def __init__(self, db, every_s: float = FLUSH_EVERY_S):
+        self.db = db
+        self.every_s = every_s
+        self._cv = threading.Condition()
+        self._ticks: list[tuple[int, Tick, float]] = []  # (trial id, tick, monotonic time handed over)
+        self._ends: list[tuple[int, object, str | None, str, threading.Event]] = []
+        self._inflight: float | None = None  # handed-over time of the oldest tick being stored now
+        self._now = False
+        self._busy = False
+        self._closed = False
+        self.failures = 0
+        self._thread = threading.Thread(target=self._run, name="tick-writer", daemon=True)
+        self._thread.start()
+
+    def add(self, trial_id: int, tick: Tick) -> None:
+        with self._cv:
+            self._ticks.append((trial_id, tick, time.monotonic()))
+
+    def flush_soon(self) -> None:
+        with self._cv:
+            self._now = True
+            self._cv.notify()
+
+    def backlog_s(self) -> float:
+        """How long the oldest tick handed over has waited to be stored (0 when all are stored)."""
+        with self._cv:
+            times = [t for t in (self._inflight, self._ticks[0][2] if self._ticks else None) if t is not None]
+        return time.monotonic() - min(times) if times else 0.0
+
+    def end(self, trial_id: int, result, outcome: str | None = None, reason: str = "",
+            timeout_s: float = END_BOUND_S, wait=None) -> bool:
+        """Store the trial's end after its ticks; True once stored, False if not within timeout_s.
+        `wait(seconds)` is called while waiting (the worker handles its pipe there)."""
+        done = threading.Event()
+        with self._cv:
+            self._ends.append((trial_id, result, outcome, reason, done))
+            self._cv.notify()
+        deadline = time.monotonic() + timeout_s
+        while not done.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            if wait is not None:
+                wait(min(left, 0.2))
+            else:
+                done.wait(min(left, 0.2))
+        return True
+
+    def drain(self, timeout_s: float) -> bool:
+        """Store what was handed over now; True if all of it was stored within timeout_s."""
+        self.flush_soon()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._cv:
+                if not self._ticks and not self._ends and not self._busy:
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self.drain(timeout_s)
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+        self._thread.join(1.0)
+
+    def _run(self) -> None:
+        from server.db import queries
+        from server.runtime import flow
+
+        last = time.monotonic()
+        while True:
+            with self._cv:
+                while not self._closed and not self._now and not self._ends:
+                    left = last + self.every_s - time.monotonic()
+                    if left <= 0 and self._ticks:
+                        break
+                    self._cv.wait(max(left, 0.05) if self._ticks else self.every_s)
+                if self._closed:
+                    return
+                ticks, self._ticks = self._ticks, []
+                ends, self._ends = self._ends, []
+                self._now, self._busy = False, True
+                self._inflight = ticks[0][2] if ticks else None
+            last = time.monotonic()
+            try:
+                by_trial: dict[int, list[Tick]] = {}
+                for trial_id, tick, _ in ticks:
+                    by_trial.setdefault(trial_id, []).append(tick)
+                with self.db.session() as s:
+                    for trial_id, rows in by_trial.items():
+                        queries.add_ticks(s, trial_id, rows)
+                    for trial_id, result, outcome, reason, _ in ends:
+                        flow.end_trial(s, trial_id, result, outcome=outcome, reason=reason)
+            except Exception as exc:  # kept and tried again: the loop goes on without them
+                self.failures += 1
+                log.warning("could not store %d tick(s) yet (%s: %s); retrying", len(ticks),
+                            type(exc).__name__, " ".join(str(exc).split())[:200])
+                with self._cv:
+                    self._ticks[:0] = ticks
+                    self._ends[:0] = ends
+                    self._busy, self._inflight = False, None
+                time.sleep(RETRY_S)
+                continue
+            with self._cv:
+                self._busy, self._inflight = False, None
+            for *_, done in ends:
+                done.set()
+
+
 class _Aborted(Exception):
+    pass
+
+
+class _StorageStalled(Exception):
     pass
 
 
@@ -70,10 +201,12 @@ class SessionWorker:
 
         self.conn = conn
         self.db = Database(db_url)
+        self.writer = TickWriter(self.db)
         self._world: World | None = None
         self._world_key: tuple[str, str] | None = None
         self.keys = KeyLatch()
         self.paused = False
+        self._stop_after = False
 
     # --- commands -------------------------------------------------------------------------------
     def _handle(self, msg) -> None:
@@ -131,7 +264,6 @@ class SessionWorker:
             self._handle(self.conn.recv())
 
     def run_trial(self, cmd: m.RunTrial) -> None:
-        from server.db import queries
         from server.planning import make_robot
 
         protocol = protocol_from_json(cmd.protocol_json)
@@ -144,19 +276,11 @@ class SessionWorker:
         robot.reset(spec.seed)
         self.keys.release_all()
         self.paused = False
-        pending: list[Tick] = [trial.start()]
-        self.conn.send(m.Frame(cmd.trial_id, frame_data(model, pending[0], spec.robot_goal, spec.road_length_m), 0.0))
+        first = trial.start()
+        self.writer.add(cmd.trial_id, first)
+        self.conn.send(m.Frame(cmd.trial_id, frame_data(model, first, spec.robot_goal, spec.road_length_m), 0.0))
         lateness: list[float] = []
         planner_ms: list[float] = []
-        last_flush = time.monotonic()
-
-        def flush() -> None:
-            nonlocal pending, last_flush
-            if pending:
-                with self.db.session() as s:
-                    queries.add_ticks(s, cmd.trial_id, pending)
-                pending = []
-            last_flush = time.monotonic()
 
         try:
             self._countdown(cmd.trial_id, protocol.trial.countdown_s)
@@ -167,7 +291,7 @@ class SessionWorker:
                 k += 1
                 self._wait(start + k * dt - time.monotonic())
                 if self.paused:
-                    flush()
+                    self.writer.flush_soon()
                     self._wait_resumed()
                     self._countdown(cmd.trial_id, protocol.trial.countdown_s)
                     start, k = time.monotonic() - dt, 1  # re-base the grid after the pause
@@ -182,22 +306,37 @@ class SessionWorker:
                         planner_ms.append(float(info["elapsed_ms"]))
                 tick = trial.step(human_action if trial.on_road(HUMAN) else None, robot_action,
                                   keys=keys, planner=info)
-                pending.append(tick)
+                self.writer.add(cmd.trial_id, tick)  # never waits on the database
                 self.conn.send(m.Frame(cmd.trial_id, frame_data(model, tick, spec.robot_goal,
                                                                  spec.road_length_m), late_ms))
-                if time.monotonic() - last_flush >= FLUSH_EVERY_S:
-                    flush()
+                if self.writer.backlog_s() > STORE_BOUND_S:
+                    raise _StorageStalled()
             result = trial.result()
-            flush()
-            with self.db.session() as s:
-                queries.finish_trial(s, cmd.trial_id, result)
+            self._store_end(cmd.trial_id, result)
             self.conn.send(m.TrialEnded(cmd.trial_id, result.outcome, result.as_dict(),
                                         _stats(lateness, planner_ms)))
-        except _Aborted:
-            flush()
-            with self.db.session() as s:
-                queries.finish_trial(s, cmd.trial_id, None, outcome="aborted")
+        except (_Aborted, _StorageStalled) as exc:
+            reason = (f"the database stored no tick for {STORE_BOUND_S:g} s"
+                      if isinstance(exc, _StorageStalled) else str(exc))
+            if isinstance(exc, _StorageStalled):
+                log.error("trial %s stopped: %s", cmd.trial_id, reason)
+            self._store_end(cmd.trial_id, None, outcome="aborted", reason=reason)
             self.conn.send(m.TrialEnded(cmd.trial_id, "aborted", None, _stats(lateness, planner_ms)))
+        except _Stopped:  # the server shuts down: what was handed over is stored; recovery ends the trial
+            self.writer.drain(5.0)
+            raise
+
+    def _store_end(self, trial_id: int, result, *, outcome: str | None = None, reason: str = "") -> None:
+        """The trial's end (after its ticks, with the participant's next step), stored before it is
+        reported. Commands arriving meanwhile are read (so the pipe never fills) and set aside."""
+        def wait(seconds: float) -> None:
+            if self.conn.poll(seconds):
+                msg = self.conn.recv()
+                if isinstance(msg, m.Stop):
+                    self._stop_after = True
+
+        if not self.writer.end(trial_id, result, outcome, reason, wait=wait):
+            raise RuntimeError(f"the database did not store the end of trial {trial_id} within {END_BOUND_S:g} s")
 
     # --- main loop ------------------------------------------------------------------------------
     def serve(self) -> None:
@@ -211,23 +350,30 @@ class SessionWorker:
                     self.run_trial(msg)
                 except _Stopped:
                     return
+                except (EOFError, OSError) as exc:  # the server went away: store the end, then exit
+                    log.warning("trial %s: lost the server (%s); storing it as aborted", msg.trial_id,
+                                type(exc).__name__)
+                    self._mark_failed(msg.trial_id, "the server process went away")
+                    return
                 except Exception as exc:  # the trial is kept and marked aborted; the process is replaced
                     log.exception("trial %s failed", msg.trial_id)
-                    self._mark_failed(msg.trial_id)
+                    self._mark_failed(msg.trial_id, f"the session worker failed: {type(exc).__name__}")
                     self.conn.send(m.Failed(msg.trial_id, f"{type(exc).__name__}: {exc}"))
+                    return
+                if self._stop_after:
                     return
             # keys/pause/resume/abort between trials are stale: ignore them
 
-    def _mark_failed(self, trial_id: int) -> None:
+    def _mark_failed(self, trial_id: int, reason: str) -> None:
+        """The trial's ticks handed over and its end (aborted), with the participant moved on."""
         try:
-            from server.db import queries
-
-            with self.db.session() as s:
-                queries.finish_trial(s, trial_id, None, outcome="aborted")
+            if not self.writer.end(trial_id, None, "aborted", reason, timeout_s=min(END_BOUND_S, 30.0)):
+                log.error("could not store trial %s as aborted: the database did not answer", trial_id)
         except Exception:
             log.error("could not mark trial %s aborted:\n%s", trial_id, traceback.format_exc())
 
     def close(self) -> None:
+        self.writer.close()
         if self._world is not None:
             self._world.close()
         self.db.dispose()
