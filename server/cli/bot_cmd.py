@@ -42,6 +42,24 @@ ReflexTtcOpt = Annotated[float | None, typer.Option(
     "--reflex-ttc-s", help="the reflex acts below this time to contact, in s (default 1)")]
 
 
+class Safety(StrEnum):
+    viable = "viable"
+    one_step = "one-step"
+    none = "none"
+
+
+SafetyOpt = Annotated[Safety | None, typer.Option(
+    "--safety", help="the safety layer over the robot's planner, overriding the protocol's planner.safety: "
+                     "viable, one-step, or none (the planner as published; docs/task_model.md)")]
+
+
+def with_safety(protocol, safety: Safety | None):
+    """The protocol with `planner.safety` set (None: as the protocol says)."""
+    if safety is None:
+        return protocol
+    return protocol.model_copy(update={"planner": protocol.planner.model_copy(update={"safety": safety.value})})
+
+
 def reflex_value(reflex: OnOff | None) -> bool | None:
     return None if reflex is None else reflex == OnOff.on
 
@@ -157,7 +175,7 @@ def virtual_study(
                                                    "(default: a new study)")] = None,
     delay_s: DelayOpt = None, noise: NoiseOpt = None, selfishness: SelfishnessOpt = None, horizon: HorizonOpt = None,
     min_gap_m: GapOpt = None, signal_s: SignalOpt = None, min_speed_mps: MinSpeedOpt = None,
-    reflex: ReflexOpt = None, reflex_ttc_s: ReflexTtcOpt = None,
+    reflex: ReflexOpt = None, reflex_ttc_s: ReflexTtcOpt = None, safety: SafetyOpt = None,
     progress: Annotated[bool, typer.Option(help="progress bar on stderr")] = True,
 ) -> None:
     """Run simulated participants through the study's protocol, schedule, flow and storage, in worker
@@ -171,9 +189,9 @@ def virtual_study(
         raise _fail("the virtual study takes one --human model")
     if world not in ("sumo", "kinematic"):
         raise _fail("--world must be sumo or kinematic")
-    if study is not None and protocol is not None:
-        raise _fail("--protocol is for a new study; an existing --study runs its own protocol")
-    proto = None if study is not None else _protocol(protocol)
+    if study is not None and (protocol is not None or safety is not None):
+        raise _fail("--protocol and --safety are for a new study; an existing --study runs its own protocol")
+    proto = None if study is not None else with_safety(_protocol(protocol), safety)
     if proto is not None:
         _check(humans, proto)
     from server.cli.db_cmd import _url

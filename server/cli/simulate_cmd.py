@@ -16,9 +16,11 @@ from server.cli.bot_cmd import (
     MinSpeedOpt,
     NoiseOpt,
     ReflexTtcOpt,
+    SafetyOpt,
     SelfishnessOpt,
     SignalOpt,
     _humans,
+    with_safety,
 )
 from server.cli.bot_cmd import OnOff as _OnOff
 
@@ -38,7 +40,7 @@ def simulate(
     reflex: Annotated[_OnOff, typer.Option(
         "--reflex", help="the driver's reflex: brake or steer away when contact is imminent (off: the model "
                          "itself)")] = _OnOff.off,
-    reflex_ttc_s: ReflexTtcOpt = None,
+    reflex_ttc_s: ReflexTtcOpt = None, safety: SafetyOpt = None,
 ) -> None:
     """Run one trial headless and print the condition, start state, outcome and per-agent results."""
     from server.runtime.headless import simulate_one
@@ -51,7 +53,7 @@ def simulate(
                       min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
                       reflex=reflex == _OnOff.on, reflex_ttc_s=reflex_ttc_s)
     try:
-        proto = load_protocol(protocol)
+        proto = with_safety(load_protocol(protocol), safety)
         summary = simulate_one(proto, world=world, road=road, alpha=alpha, seed=seed, human=spec.model,
                                human_params=spec.params, with_ticks=ticks)
     except (ProtocolError, ValueError) as exc:

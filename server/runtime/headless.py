@@ -56,6 +56,7 @@ def simulate_one(protocol: Protocol, *, world: str, road: float, alpha: float, s
         result, ticks = run_trial(protocol, spec, w, driver, make_robot(protocol, alpha))
     out = {
         "world": world, "human_model": human, "human_params": driver.params(),
+        "safety": protocol.planner.safety,
         "condition": {"road_length_m": road, "alpha": alpha},
         "start": {
             "human": {"lane": spec.human_lane, "speed_mps": spec.human_speed_mps, "goal_lane": spec.human_goal},
