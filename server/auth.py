@@ -3,11 +3,16 @@
 - Passwords are hashed with argon2id (argon2-cffi's `PasswordHasher` defaults). A login for a user
   that does not exist is checked against a dummy hash, so both cases take the same time.
 - A session is the cookie ``ms_admin``: an itsdangerous `URLSafeTimedSerializer` signature (key:
-  ``Settings.resolved_secret_key()``) over ``{"a": admin id, "p": password fingerprint, "c": csrf}``.
+  ``Settings.resolved_secret_key()``) over ``{"a": admin id, "p": password fingerprint, "c": csrf, "s": session id}``.
   It expires after `SESSION_MAX_AGE_S`; a changed password (new fingerprint) ends every session.
 - The CSRF token is random per session, carried inside the signed cookie; state-changing requests
   repeat it in the ``X-CSRF-Token`` header, compared with `hmac.compare_digest`.
-- `LoginLimiter` counts failed logins per username and per client address in a sliding window.
+- `LoginLimiter` counts failed logins per username and per client address in a sliding window. A
+  login takes its place in the count (`reserve`) before the password is checked, in one locked step,
+  so a burst of concurrent attempts cannot all pass the check while the slow hash runs; a correct
+  password gives the place back (`release`).
+- Logout is server-side: the cookie also names a row of ``admin_sessions`` (``"s"``, random); a
+  session is valid only while its row exists, and logout deletes it.
 """
 
 from __future__ import annotations
@@ -68,6 +73,7 @@ class AdminSession:
     admin_id: int
     fingerprint: str
     csrf: str
+    sid: str = ""  # the admin_sessions row; "" in a cookie from before server-side sessions: not valid
 
 
 class SessionSigner:
@@ -80,8 +86,11 @@ class SessionSigner:
         self._serializer = URLSafeTimedSerializer(secret_key, salt=SESSION_SALT)
 
     def issue(self, admin_id: int, password_hash: str) -> tuple[str, AdminSession]:
-        session = AdminSession(int(admin_id), password_fingerprint(password_hash), secrets.token_urlsafe(32))
-        value = self._serializer.dumps({"a": session.admin_id, "p": session.fingerprint, "c": session.csrf})
+        """A new session (store ``session.sid`` in ``admin_sessions`` before handing out the cookie)."""
+        session = AdminSession(int(admin_id), password_fingerprint(password_hash), secrets.token_urlsafe(32),
+                               secrets.token_urlsafe(32))
+        value = self._serializer.dumps({"a": session.admin_id, "p": session.fingerprint, "c": session.csrf,
+                                        "s": session.sid})
         return value, session
 
     def read(self, value: str | None) -> AdminSession | None:
@@ -94,10 +103,12 @@ class SessionSigner:
             return None
         if not isinstance(data, dict):
             return None
-        admin_id, fingerprint, csrf = data.get("a"), data.get("p"), data.get("c")
+        admin_id, fingerprint, csrf, sid = data.get("a"), data.get("p"), data.get("c"), data.get("s")
         if not isinstance(admin_id, int) or not isinstance(fingerprint, str) or not isinstance(csrf, str):
             return None
-        return AdminSession(admin_id, fingerprint, csrf)
+        if not isinstance(sid, str) or not sid:
+            return None
+        return AdminSession(admin_id, fingerprint, csrf, sid)
 
 
 def csrf_matches(session: AdminSession, header_value: str | None) -> bool:
@@ -141,15 +152,49 @@ class LoginLimiter:
                     wait = max(wait, self.window_s - (now - times[-self.max_failures]))
         return 0 if wait <= 0 else max(1, int(wait + 0.999))
 
+    def reserve(self, *keys: str) -> tuple[int, float]:
+        """One locked step: ``(0, stamp)`` with an attempt counted against every key when each has room,
+        else ``(seconds to wait, 0.0)`` and nothing counted. Check the password only after a 0."""
+        now = self._clock()
+        with self._lock:
+            wait = 0.0
+            for key in keys:
+                times = self._prune(key, now)
+                if len(times) >= self.max_failures:
+                    wait = max(wait, self.window_s - (now - times[-self.max_failures]))
+            if wait > 0:
+                return max(1, int(wait + 0.999)), 0.0
+            for key in keys:
+                self._failures.setdefault(key, deque()).append(now)
+            self._bound()
+        return 0, now
+
+    def release(self, stamp: float, user_key: str, *other_keys: str) -> None:
+        """A reserved attempt succeeded: forget the user's failures, give the others their place back."""
+        with self._lock:
+            self._failures.pop(user_key, None)
+            for key in other_keys:
+                times = self._failures.get(key)
+                if times is not None:
+                    try:
+                        times.remove(stamp)
+                    except ValueError:
+                        pass
+                    if not times:
+                        self._failures.pop(key, None)
+
+    def _bound(self) -> None:
+        if len(self._failures) > 100_000:  # bound the memory a flood of random names can take
+            for key in list(self._failures)[:50_000]:
+                self._failures.pop(key, None)
+
     def failed(self, *keys: str) -> None:
         now = self._clock()
         with self._lock:
             for key in keys:
                 self._prune(key, now)
                 self._failures.setdefault(key, deque()).append(now)
-            if len(self._failures) > 100_000:  # bound the memory a flood of random names can take
-                for key in list(self._failures)[:50_000]:
-                    self._failures.pop(key, None)
+            self._bound()
 
     def succeeded(self, key: str) -> None:
         with self._lock:

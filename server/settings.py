@@ -8,7 +8,13 @@ Fields:
 - ``secret_key``: signs cookies; empty means generated once and kept in ``data/secret.key``
   (read it with ``Settings.resolved_secret_key()``).
 - ``pool_size``: pre-started session workers per node.
-- ``public_url``: the URL participants reach the server at ('' = derived from the request).
+- ``public_url``: the URL participants reach the server at ('' = derived from the request). The
+  driving socket accepts browser pages from this origin (or from the request's own host) only.
+- ``forwarded_allow_ips``: comma-separated addresses of reverse proxies whose ``X-Forwarded-For`` /
+  ``X-Forwarded-Proto`` headers are believed (``MERGE_STUDY_FORWARDED_ALLOW_IPS``, ``serve
+  --forwarded-allow-ips``); default '' = none: the address a request came from is the client's.
+- ``api_docs``: who gets ``/docs``, ``/redoc`` and ``/openapi.json``: ``admin`` (default: logged-in
+  experimenters), ``public`` (anyone: for development) or ``off``.
 
 ``Settings()`` reads the environment when it is called, never at import time.
 """
@@ -18,6 +24,7 @@ from __future__ import annotations
 import os
 import secrets
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -45,6 +52,8 @@ class Settings(BaseSettings):
     secret_key: str = ""
     pool_size: int = Field(2, ge=0, description="pre-started session workers per node")
     public_url: str = ""
+    forwarded_allow_ips: str = Field("", description="proxies whose X-Forwarded-* headers are believed")
+    api_docs: Literal["admin", "public", "off"] = "admin"
 
     @field_validator("db_url")
     @classmethod

@@ -13,7 +13,8 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import select
 
-from server.api import admin, driving, participant
+from server.api import admin, api_docs, driving, participant
+from server.api.guards import MAX_BODY_BYTES, BodyLimit, SecurityHeaders
 from server.db import Database, queries
 from server.db.models import Study
 from server.runtime import flow
@@ -24,8 +25,6 @@ from server.web_files import WEB_DIR, message_page
 from study_protocol import load_protocol
 
 log = logging.getLogger("merge_study.app")
-
-MAX_BODY_BYTES = 16 * 1024
 
 
 def ensure_default_study(db: Database) -> list[Study]:
@@ -66,15 +65,10 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
             db.dispose()
 
     app = FastAPI(title="Merge Study", version="0.1.0", lifespan=lifespan,
-                  description="Runs the double-lane-merge user study of Bansal et al. (IROS 2018).")
-
-    @app.middleware("http")
-    async def limit_body(request: Request, call_next):
-        length = request.headers.get("content-length")
-        if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
-            return JSONResponse({"detail": {"code": "too_large", "message": "request body over 16 KiB"}},
-                                status_code=413)
-        return await call_next(request)
+                  description="Runs the double-lane-merge user study of Bansal et al. (IROS 2018).",
+                  docs_url=None, redoc_url=None, openapi_url=None)  # api_docs.install: per the setting
+    app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
+    app.add_middleware(SecurityHeaders)
 
     @app.exception_handler(flow.FlowError)
     async def flow_error(request: Request, exc: flow.FlowError):
@@ -112,5 +106,6 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
     app.include_router(participant.router)
     app.include_router(driving.router)
     admin.install(app, settings)
+    api_docs.install(app, settings)
     app.mount("/web", StaticFiles(directory=WEB_DIR), name="web")
     return app

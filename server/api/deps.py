@@ -9,11 +9,13 @@ from markdown_it import MarkdownIt
 
 from server.db import Database
 
-_md = MarkdownIt("commonmark").enable("table")
+# html=False: raw HTML in a protocol text is shown as text, never passed to the page (stored XSS,
+# issue 13); markdown-it's link check still refuses javascript:, vbscript:, file: and data: links.
+_md = MarkdownIt("commonmark", {"html": False}).enable("table")
 
 
 def render_markdown(text: str) -> str:
-    """Protocol texts are the experimenter's own Markdown; rendered once per request on the server."""
+    """Protocol texts are the experimenter's own Markdown, without raw HTML; rendered once per request."""
     return _md.render(text)
 
 

@@ -6,6 +6,7 @@ import asyncio
 import json
 import time
 from collections import deque
+from urllib.parse import urlsplit
 
 from fastapi import APIRouter, WebSocket
 from pydantic import ValidationError
@@ -23,6 +24,7 @@ MAX_MESSAGES_PER_S = 60
 
 CLOSE_TOO_BIG = 1009
 CLOSE_BAD_MESSAGE = 4400
+CLOSE_OTHER_ORIGIN = 4403
 CLOSE_UNKNOWN = 4404
 CLOSE_NOT_DRIVING = 4409
 CLOSE_FINISHED = 4410
@@ -48,6 +50,20 @@ def _lookup(db, token: str) -> tuple[int | None, str | None]:
         return (None, None) if p is None else (p.id, p.step)
 
 
+def same_origin(ws: WebSocket) -> bool:
+    """A browser's socket must come from this server's page: its Origin is the request's own host or
+    ``public_url``'s. No Origin (not a browser: the bots, scripts) is allowed; the token decides."""
+    origin = ws.headers.get("origin")
+    if origin is None:
+        return True
+    netloc = urlsplit(origin).netloc.lower()
+    allowed = {ws.headers.get("host", "").lower()}
+    public = ws.app.state.admin.settings.public_url
+    if public:
+        allowed.add(urlsplit(public).netloc.lower())
+    return bool(netloc) and netloc in allowed
+
+
 async def _refuse(ws: WebSocket, code: int, reason: str, error_code: str) -> None:
     await ws.send_json({"type": "error", "code": error_code, "message": reason})
     await ws.close(code=code, reason=reason[:120])
@@ -56,6 +72,8 @@ async def _refuse(ws: WebSocket, code: int, reason: str, error_code: str) -> Non
 @router.websocket("/ws/p/{token}")
 async def drive(ws: WebSocket, token: str) -> None:
     await ws.accept()
+    if not same_origin(ws):
+        return await _refuse(ws, CLOSE_OTHER_ORIGIN, "another site's page may not drive", "origin")
     manager: SessionManager = ws.app.state.sessions
     pid, step = await asyncio.to_thread(_lookup, ws.app.state.db, token)
     if pid is None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hmac
+
 from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from sqlalchemy import select
@@ -14,6 +16,9 @@ from server.runtime import flow
 from server.web_files import WEB_DIR, message_page
 
 router = APIRouter(tags=["participant"])
+JOIN_COOKIE = "ms_join"  # the participant tokens of this browser's first visits ("."-joined)
+JOIN_COOKIE_TOKENS = 8  # a shared lab computer: the last few participants who joined on it
+JOIN_COOKIE_MAX_AGE_S = 30 * 24 * 3600
 _ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 410: {"model": ErrorOut}, 422: {"model": ErrorOut}}
 
 
@@ -103,8 +108,21 @@ def join(study_token: str, request: Request, db: DbDep):
         if external_id:
             p = s.scalar(select(Participant).where(Participant.study_id == study.id,
                                                    Participant.external_id == external_id))
+        proofs = (request.cookies.get(JOIN_COOKIE) or "").split(".")[-JOIN_COOKIE_TOKENS:]
+        if p is not None and not any(hmac.compare_digest(t.encode(), p.token.encode()) for t in proofs):
+            # a returning id resumes only in the browser its first visit was in (the cookie), or
+            # with its own /p/ link: the study link and an id are not enough to take over a session
+            return message_page("Already taking part", "This id is already taking part in the study. "
+                                "To continue, open the link of your first visit (the address starting with "
+                                "/p/ that the study page showed), or use the browser you started in.",
+                                status_code=409)
         if p is None:
             p = queries.create_participant(s, study, label=label, external_id=external_id, simulated=simulated)
             queries.log_event(s, p, "joined", "study-wide link")
         token = p.token
-    return RedirectResponse(f"/p/{token}", status_code=303)
+    response = RedirectResponse(f"/p/{token}", status_code=303)
+    # the proof of the first visit: HttpOnly, sent back only to this study's link
+    kept = ".".join([t for t in proofs if t and t != token][-(JOIN_COOKIE_TOKENS - 1):] + [token])
+    response.set_cookie(JOIN_COOKIE, kept, max_age=JOIN_COOKIE_MAX_AGE_S, path=f"/join/{study_token}",
+                        httponly=True, samesite="lax", secure=request.url.scheme == "https")
+    return response

@@ -9,6 +9,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+INT32_MAX = 2**31 - 1  # every integer a request carries fits the database's 32-bit columns (issue 13)
+
 
 class _In(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -22,7 +24,7 @@ class ConsentIn(_In):
 
 class DemographicsIn(_In):
     gender: str = Field(max_length=32)
-    age: int
+    age: int = Field(ge=-INT32_MAX, le=INT32_MAX)  # the protocol's own range is checked by the flow
     driving_licence: bool
 
 
@@ -31,9 +33,9 @@ class InstructionsIn(_In):
 
 
 class AnswersIn(_In):
-    trial_index: int = Field(ge=0)
-    q1: int
-    q2: int
+    trial_index: int = Field(ge=0, le=INT32_MAX)
+    q1: int = Field(ge=-INT32_MAX, le=INT32_MAX)  # the question's own options are checked by the flow
+    q2: int = Field(ge=-INT32_MAX, le=INT32_MAX)
     response_time_s: float | None = Field(default=None, ge=0, le=86400)
 
 
@@ -102,7 +104,7 @@ class KeysMsg(_In):
     down: bool = False
     left: bool = False
     right: bool = False
-    seq: int | None = Field(default=None, ge=0)
+    seq: int | None = Field(default=None, ge=0, le=INT32_MAX)
 
 
 # --- WebSocket: server -> page (documented shapes; built as dicts on the hot path) -------------

@@ -18,6 +18,9 @@ def serve(
     pool_size: Annotated[int | None, typer.Option(help="session workers kept started ahead")] = None,
     world: Annotated[str, typer.Option(help="sumo (the study) or kinematic (fast, for development)")] = "sumo",
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+    forwarded_allow_ips: Annotated[str | None, typer.Option(
+        help="comma-separated addresses of reverse proxies whose X-Forwarded-For/-Proto are believed; "
+             "default none [env MERGE_STUDY_FORWARDED_ALLOW_IPS]")] = None,
 ) -> None:
     """Run the study server. On a fresh database it creates the paper's study and prints its link."""
     import uvicorn
@@ -26,7 +29,8 @@ def serve(
     from server.db import DatabaseURLError
     from server.settings import Settings
 
-    overrides = {k: v for k, v in {"host": host, "port": port, "db_url": db, "pool_size": pool_size}.items()
+    overrides = {k: v for k, v in {"host": host, "port": port, "db_url": db, "pool_size": pool_size,
+                                     "forwarded_allow_ips": forwarded_allow_ips}.items()
                  if v is not None}
     try:
         settings = Settings(**overrides)
@@ -43,5 +47,8 @@ def serve(
         typer.echo(line, err=False)
 
     application = create_app(settings, world=world, announce=announce)
+    # proxy headers only from the configured proxies (uvicorn's own default would trust loopback)
+    proxies = settings.forwarded_allow_ips.strip()
     uvicorn.run(application, host=settings.host, port=settings.port, log_level=log_level,
+                proxy_headers=bool(proxies), forwarded_allow_ips=proxies or None,
                 ws_max_size=64 * 1024, ws_ping_interval=5.0, ws_ping_timeout=10.0, timeout_graceful_shutdown=5)

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
+from sqlalchemy import delete
 
 from server.api.admin.context import context, fail
 from server.api.admin.schemas import LoginIn, OkOut, SessionOut
@@ -11,6 +14,7 @@ from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.schemas import ErrorOut
 from server.auth import COOKIE_NAME, SESSION_MAX_AGE_S, verify_password
 from server.db import queries
+from server.db.models import AdminSession, utcnow
 
 public = APIRouter(prefix="/api/admin", tags=["admin"])
 router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRoute, dependencies=DOCUMENTED)
@@ -36,7 +40,8 @@ def login(body: LoginIn, request: Request):
     _check_origin(request)
     ctx = context(request)
     keys = (f"user:{body.username.strip().lower()}", f"ip:{request.client.host if request.client else '?'}")
-    wait = ctx.limiter.retry_after_s(*keys)
+    # counted before the (slow) password check, in one locked step: a concurrent burst cannot slip past
+    wait, stamp = ctx.limiter.reserve(*keys)
     if wait:
         raise fail(429, "too_many_attempts", f"too many failed logins: try again in {wait} s",
                    headers={"Retry-After": str(wait)})
@@ -46,10 +51,13 @@ def login(body: LoginIn, request: Request):
         ok = verify_password(password_hash, body.password)
         admin_id, username = (admin.id, admin.username) if admin is not None else (None, body.username)
     if not ok:
-        ctx.limiter.failed(*keys)
         raise fail(401, "bad_credentials", "wrong username or password")
-    ctx.limiter.succeeded(keys[0])
+    ctx.limiter.release(stamp, *keys)
     value, session = ctx.signer.issue(admin_id, password_hash)
+    with request.app.state.db.session() as s:
+        stale = utcnow() - timedelta(seconds=ctx.signer.max_age_s)
+        s.execute(delete(AdminSession).where(AdminSession.admin_id == admin_id, AdminSession.created_at < stale))
+        s.add(AdminSession(id=session.sid, admin_id=admin_id))
     response = JSONResponse(SessionOut(username=username, csrf_token=session.csrf,
                                        max_age_s=ctx.signer.max_age_s).model_dump(),
                             headers={"Cache-Control": "no-store"})
@@ -59,8 +67,11 @@ def login(body: LoginIn, request: Request):
 
 
 @router.post("/logout", response_model=OkOut)
-def logout(admin: CurrentAdmin):
-    """End the session in this browser (the cookie is deleted)."""
+def logout(admin: CurrentAdmin, request: Request):
+    """End the session on the server (its row is deleted: the cookie is refused from now on, even if it
+    was copied) and delete the cookie in this browser. The account's other sessions go on."""
+    with request.app.state.db.session() as s:
+        s.execute(delete(AdminSession).where(AdminSession.id == admin.sid))
     response = JSONResponse({"ok": True}, headers={"Cache-Control": "no-store"})
     response.delete_cookie(COOKIE_NAME, path="/", httponly=True, samesite="strict")
     return response

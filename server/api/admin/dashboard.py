@@ -10,6 +10,7 @@ from sqlalchemy import select
 from server.api.admin.schemas import BalanceOut, ConditionRow, DashboardOut, ExclusionRow, ParticipantRow
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study, live_participant_ids, study_out
+from server.api.guards import DbId
 from server.db import queries
 from server.db.models import Event, Participant, Trial
 from server.runtime import flow
@@ -64,7 +65,7 @@ def _balance(rows: list[ConditionRow]) -> BalanceOut:
 
 
 @router.get("/studies/{study_id}/dashboard", response_model=DashboardOut, responses=ERRORS)
-def dashboard(study_id: int, admin: CurrentAdmin, request: Request,
+def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
               include_simulated: bool = Query(False, description="count simulated participants' trials too"),
               ) -> DashboardOut:
     """Participants (status, progress, last activity), trials per condition (non-practice) and exclusions."""

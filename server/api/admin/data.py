@@ -20,6 +20,7 @@ from starlette.background import BackgroundTask
 from server.api.admin.context import fail
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study
+from server.api.guards import DbId, csp_for_html
 from server.db import queries
 from server.db.export import ExportError, export
 from server.db.models import Participant, Trial
@@ -48,7 +49,7 @@ def _temp_dir() -> Path:
 
 
 @router.get("/studies/{study_id}/export.zip", response_class=FileResponse, responses=_DOWNLOAD_ERRORS)
-def export_zip(study_id: int, admin: CurrentAdmin, request: Request):
+def export_zip(study_id: DbId, admin: CurrentAdmin, request: Request):
     """``study<ID>-export.zip``: studies, participants, trials, responses, ticks, events (CSV), the
     protocol as stored and codebook.md, read in one snapshot. A study without trials gives the
     tables with their headers only."""
@@ -69,7 +70,7 @@ def export_zip(study_id: int, admin: CurrentAdmin, request: Request):
 
 @router.get("/studies/{study_id}/report", responses={**_DOWNLOAD_ERRORS, 200: {
     "content": {"text/html": {}, "application/zip": {}}}})
-def report(study_id: int, admin: CurrentAdmin, request: Request,
+def report(study_id: DbId, admin: CurrentAdmin, request: Request,
            format: Literal["html", "zip"] = Query("html", description="report.html alone (self-contained), "
                                                   "or a zip of the report folder (figures, tables, stats.json)"),
            include_simulated: bool | None = Query(None, description="default: the protocol's exclusions setting")):
@@ -108,7 +109,7 @@ def report(study_id: int, admin: CurrentAdmin, request: Request,
             text = paths["report"].read_text(encoding="utf-8")
             shutil.rmtree(tmp, ignore_errors=True)
             return HTMLResponse(text, headers={
-                "Cache-Control": "no-store",
+                "Cache-Control": "no-store", "Content-Security-Policy": csp_for_html(text, img_src="data:"),
                 "Content-Disposition": f'inline; filename="study{study_id}-report.html"'})
         name = f"study{study_id}-report"
         target = _zip(tmp / "report", tmp / f"{name}.zip", name)

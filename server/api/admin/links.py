@@ -19,6 +19,7 @@ from server.api.admin.context import context, fail
 from server.api.admin.schemas import BatchOut, LinkOut, LinksCreatedOut, LinksIn, LinksOut
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study
+from server.api.guards import DbId
 from server.db import queries
 from server.db.models import Event, Participant
 
@@ -41,7 +42,7 @@ def _made_links(s, study_id: int, batch: str | None = None) -> list[tuple[Partic
 
 @router.post("/studies/{study_id}/links", response_model=LinksCreatedOut, status_code=201,
              responses={**ERRORS, 409: ERRORS[404]})
-def create_links(study_id: int, body: LinksIn, admin: CurrentAdmin, request: Request) -> LinksCreatedOut:
+def create_links(study_id: DbId, body: LinksIn, admin: CurrentAdmin, request: Request) -> LinksCreatedOut:
     """``count`` single-use links: one with ``label`` as its label, or a batch labelled ``{label}-001``..."""
     base = context(request).base_url(request)
     label = (body.label or "").strip() or None
@@ -64,7 +65,7 @@ def create_links(study_id: int, body: LinksIn, admin: CurrentAdmin, request: Req
 
 
 @router.get("/studies/{study_id}/links", response_model=LinksOut, responses=ERRORS)
-def list_links(study_id: int, admin: CurrentAdmin, request: Request) -> LinksOut:
+def list_links(study_id: DbId, admin: CurrentAdmin, request: Request) -> LinksOut:
     """Every single-use link made for the study, and its batches (newest first)."""
     base = context(request).base_url(request)
     with request.app.state.db.session() as s:
@@ -84,7 +85,7 @@ def list_links(study_id: int, admin: CurrentAdmin, request: Request) -> LinksOut
 
 
 @router.get("/studies/{study_id}/links.csv", response_class=Response, responses=ERRORS)
-def links_csv(study_id: int, admin: CurrentAdmin, request: Request,
+def links_csv(study_id: DbId, admin: CurrentAdmin, request: Request,
               batch: str | None = Query(None, max_length=16, description="one batch (default: every link)")):
     """The links as CSV (label, url, participant id, batch, step, created_at), for mail merges and lab sheets."""
     base = context(request).base_url(request)

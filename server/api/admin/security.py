@@ -24,6 +24,7 @@ from starlette.requests import HTTPConnection
 from server.api.admin.context import context
 from server.auth import COOKIE_NAME, CSRF_HEADER, csrf_matches, password_fingerprint
 from server.db.models import Admin
+from server.db.models import AdminSession as AdminSessionRow
 
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 LOGIN_PAGE = "/admin/login"
@@ -40,6 +41,7 @@ class AdminIdentity:
     admin_id: int
     username: str
     csrf: str
+    sid: str
 
 
 def identify(conn: HTTPConnection) -> AdminIdentity | None:
@@ -51,7 +53,10 @@ def identify(conn: HTTPConnection) -> AdminIdentity | None:
         admin = s.get(Admin, session.admin_id)
         if admin is None or password_fingerprint(admin.password_hash) != session.fingerprint:
             return None
-        return AdminIdentity(admin.id, admin.username, session.csrf)
+        row = s.get(AdminSessionRow, session.sid)
+        if row is None or row.admin_id != admin.id:  # logged out (the row is deleted at logout)
+            return None
+        return AdminIdentity(admin.id, admin.username, session.csrf, session.sid)
 
 
 def _error(status: int, code: str, message: str, *, clear_cookie: bool = False) -> JSONResponse:

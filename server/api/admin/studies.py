@@ -27,6 +27,7 @@ from server.api.admin.schemas import (
     StudyOut,
 )
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
+from server.api.guards import DbId
 from server.api.schemas import ErrorOut
 from server.db import queries
 from server.db.models import Participant, Study
@@ -127,14 +128,14 @@ def create_study(body: StudyCreateIn, admin: CurrentAdmin, request: Request) -> 
 
 
 @router.get("/studies/{study_id}", response_model=StudyDetailOut, responses=ERRORS)
-def get_study_detail(study_id: int, admin: CurrentAdmin, request: Request) -> StudyDetailOut:
+def get_study_detail(study_id: DbId, admin: CurrentAdmin, request: Request) -> StudyDetailOut:
     """The study, its links and its stored protocol (read-only) with the protocol's hash."""
     with request.app.state.db.session() as s:
         return study_detail(s, get_study(s, study_id), request)
 
 
 @router.post("/studies/{study_id}/status", response_model=StudyOut, responses=ERRORS)
-def set_status(study_id: int, body: StatusIn, admin: CurrentAdmin, request: Request) -> StudyOut:
+def set_status(study_id: DbId, body: StatusIn, admin: CurrentAdmin, request: Request) -> StudyOut:
     """Open, pause or close the study. Only an open study's study-wide link lets new participants in."""
     with request.app.state.db.session() as s:
         study = get_study(s, study_id)

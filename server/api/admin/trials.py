@@ -12,6 +12,7 @@ from server.api.admin.dashboard import abort_reasons
 from server.api.admin.schemas import AnswerOut, ReplayConfig, TrialDetailOut, TrialRow, TrialsOut
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study
+from server.api.guards import INT32_MAX, DbId
 from server.db import queries
 from server.db.models import Event, Participant, Response, Study, Tick, Trial
 from study_protocol.schema import Protocol
@@ -49,16 +50,16 @@ def _row(t: Trial, p: Participant, r: Response | None, protocol: Protocol) -> Tr
 
 @router.get("/studies/{study_id}/trials", response_model=TrialsOut, responses=ERRORS)
 def list_trials(
-    study_id: int, admin: CurrentAdmin, request: Request,
+    study_id: DbId, admin: CurrentAdmin, request: Request,
     participant: str | None = Query(None, max_length=200, description="public id (or its start) or label contains"),
     outcome: Literal["completed", "collision", "timeout", "aborted", "running"] | None = None,
     practice: Literal["all", "exclude", "only"] = "all",
-    road_length_m: float | None = None,
+    road_length_m: float | None = Query(None, ge=0, le=1e6),
     alpha: float | None = Query(None, ge=0, le=1),
     answered: bool | None = None,
     simulated: bool | None = None,
     limit: int = Query(200, ge=1, le=2000),
-    offset: int = Query(0, ge=0),
+    offset: int = Query(0, ge=0, le=INT32_MAX),
 ) -> TrialsOut:
     """The study's trials, newest participant first, each with its outcome, measures and answers."""
     with request.app.state.db.session() as s:
@@ -93,7 +94,7 @@ def list_trials(
 
 
 @router.get("/trials/{trial_id}", response_model=TrialDetailOut, responses=ERRORS)
-def trial_detail(trial_id: int, admin: CurrentAdmin, request: Request) -> TrialDetailOut:
+def trial_detail(trial_id: DbId, admin: CurrentAdmin, request: Request) -> TrialDetailOut:
     """One stored trial for the replay: its row and answers, the renderer's configuration, its events,
     and its ticks as arrays (``ticks["human_y"][i]`` is the human car's y at tick ``ticks["tick"][i]``)."""
     with request.app.state.db.session() as s:
