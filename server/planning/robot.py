@@ -81,6 +81,8 @@ class PlannerRobot(Controller):
             return chosen, result, record
         record["safety_override"] = True
         if chk.safe.any():  # the best safe first action, by the exact value of the restricted problem
+            if self.mode == "paper":  # the anytime search shares one budget per tick between both calls
+                kwargs = {**kwargs, "budget_s": max(self.budget_s - result.elapsed_ms / 1e3, _MIN_REPLAN_S)}
             best = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng,
                         first_mask=chk.safe, **kwargs)
             return best.robot_action, best, record
@@ -93,4 +95,5 @@ class PlannerRobot(Controller):
         return chosen, result, record
 
 
+_MIN_REPLAN_S = 0.005  # [s] least budget of paper mode's re-plan over the safe first actions
 _NO_LAYER = {"safety_rejected": None, "safety_override": None, "safety_fallback": None}

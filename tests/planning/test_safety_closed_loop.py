@@ -77,3 +77,15 @@ def test_without_the_layer_the_published_planner_does_drive_into_a_passive_human
     results = [_play(protocol, model, world, spec, "keep", False, safety_mode="none") for spec in specs]
     caused = [r.collision_cause for r in results if r.collision]
     assert len(caused) >= len(results) // 2 and set(caused) <= {"robot", "both"}
+
+
+def test_the_layer_holds_for_the_papers_anytime_planner_too(protocol, model):
+    # paper mode (Algorithm 1 with a time budget, as the authors ran it): the same layer, the re-plan
+    # sharing the tick's budget
+    world = KinematicWorld(model)
+    specs = [s for s in _trials(protocol, range(2)) if s.alpha >= 0.6]
+    for spec in specs:
+        robot = PlannerRobot(protocol, spec.alpha, mode="paper", budget_s=0.02, safety_mode="viable")
+        result, ticks = run_trial(protocol, spec, world, make_driver("keep", protocol, reflex=False), robot)
+        assert not result.collision, spec
+        assert all(t.planner["mode"] in ("paper", "drive-on") for t in ticks[1:] if t.planner)
