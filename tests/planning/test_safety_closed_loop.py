@@ -90,3 +90,28 @@ def test_the_layer_holds_for_the_papers_anytime_planner_too(protocol, model):
         result, ticks = run_trial(protocol, spec, world, make_driver("keep", protocol, reflex=False), robot)
         assert not result.collision, spec
         assert all(t.planner["mode"] in ("paper", "drive-on") for t in ticks[1:] if t.planner)
+
+
+class _Pedals:
+    """A participant who only presses Up and Down, at random, never steering."""
+
+    name = "pedals"
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs):
+        from server.sim.control import Decision
+        from server.sim.model import Action
+
+        return Decision(Action(int(self.rng.choice([Action.ACCELERATE, Action.DECELERATE, Action.STAY]))))
+
+
+def test_a_human_on_the_pedals_only_is_never_driven_into(protocol, model):
+    world = KinematicWorld(model)
+    results = []
+    for spec in _trials(protocol, range(4)):
+        robot = PlannerRobot(protocol, spec.alpha, safety_mode="viable")
+        results.append(run_trial(protocol, spec, world, _Pedals(), robot)[0])
+    assert len(results) == 4 * len(protocol.conditions.alphas)
+    assert [r.collision_cause for r in results if r.collision_cause in ("robot", "both")] == []
