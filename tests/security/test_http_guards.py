@@ -1,0 +1,225 @@
+"""Bad input at the HTTP edge, against a real server on loopback (issue 13, points 4-7): a concurrent
+login burst, forged X-Forwarded-For, chunked oversized bodies, out-of-range integers, server-side
+logout and the API docs."""
+
+from __future__ import annotations
+
+import select as io_select
+import socket
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import pytest
+from sqlalchemy import func, select
+
+from server.auth import LOGIN_MAX_FAILURES
+from server.db import Database
+from server.db.models import AdminSession
+from tests.security.conftest import PASSWORD, USERNAME, serve, stored_digest
+
+INT64 = 2**63
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with serve(tmp_path_factory.mktemp("guards")) as srv:
+        yield srv
+        assert "Traceback" not in srv.log(), srv.log()
+
+
+def _join(server, client: httpx.Client) -> str:
+    r = client.get(server.base + server.study_link, follow_redirects=False)
+    assert r.status_code == 303
+    return r.headers["location"].rsplit("/", 1)[1]
+
+
+def test_a_concurrent_burst_of_wrong_logins_is_limited(tmp_path):
+    # a server of its own: every test's client comes from 127.0.0.1, and this one uses its budget up
+    with serve(tmp_path) as srv:
+        def wrong(i: int) -> int:
+            with httpx.Client(timeout=60) as c:
+                return c.post(srv.base + "/api/admin/login",
+                              json={"username": USERNAME, "password": f"wrong password {i}"}).status_code
+
+        with ThreadPoolExecutor(30) as pool:
+            codes = list(pool.map(wrong, range(30)))
+        assert codes.count(401) == LOGIN_MAX_FAILURES and codes.count(429) == 30 - LOGIN_MAX_FAILURES, codes
+        # the right password is refused too until the window has passed: the burst gained nothing
+        r = httpx.post(srv.base + "/api/admin/login", json={"username": USERNAME, "password": PASSWORD})
+        assert r.status_code == 429 and int(r.headers["retry-after"]) > 0
+        assert "Traceback" not in srv.log()
+
+
+def _logins(base: str, names: str, forwarded: str) -> list[int]:
+    """Wrong logins, another user name and another X-Forwarded-For each time: only the per-address count
+    can stop them."""
+    return [httpx.post(base + "/api/admin/login", headers={"X-Forwarded-For": forwarded.format(i)},
+                       json={"username": names.format(i), "password": "wrong password"}).status_code
+            for i in range(LOGIN_MAX_FAILURES + 3)]
+
+
+def test_a_forged_forwarded_for_does_not_escape_the_per_address_limit(tmp_path):
+    with serve(tmp_path) as srv:
+        assert _logins(srv.base, "xff{}", "203.0.113.{}") == [401] * LOGIN_MAX_FAILURES + [429] * 3
+
+
+def test_forwarded_for_is_believed_from_a_configured_proxy_only(tmp_path):
+    with serve(tmp_path, "--forwarded-allow-ips", "127.0.0.1") as srv:
+        # each forwarded client has its own count
+        assert _logins(srv.base, "proxied{}", "198.51.100.{}") == [401] * (LOGIN_MAX_FAILURES + 3)
+        assert "Traceback" not in srv.log()
+
+
+def _chunked_upload(base: str, path: str, total: int, chunk: int = 8 * 1024) -> tuple[int, int]:
+    """Send a chunked POST of ``total`` bytes, stopping once the server answers; (status, bytes sent)."""
+    host, port = base.removeprefix("http://").split(":")
+    sock = socket.create_connection((host, int(port)), timeout=10)
+    sent = 0
+    try:
+        sock.sendall(f"POST {path} HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
+                     "Transfer-Encoding: chunked\r\n\r\n".encode())
+        frame = b"%x\r\n%s\r\n" % (chunk, b"[" * chunk)
+        while sent < total and not io_select.select([sock], [], [], 0.002)[0]:
+            try:
+                sock.sendall(frame)
+            except OSError:
+                break
+            sent += chunk
+        answer = b""
+        while b"\r\n" not in answer:
+            more = sock.recv(65536)
+            if not more:
+                break
+            answer += more
+        return int(answer.split(b" ", 2)[1]), sent
+    finally:
+        sock.close()
+
+
+def test_a_chunked_oversized_body_is_refused_on_the_bytes_read(server):
+    with httpx.Client() as c:
+        token = _join(server, c)
+    before = stored_digest(server.db_url)
+    for path in ("/api/admin/login", f"/api/p/{token}/consent"):
+        status, sent = _chunked_upload(server.base, path, 20 * 1024 * 1024)
+        assert status == 413
+        assert sent < 20 * 1024 * 1024  # answered before the 20 MB were all sent
+    assert stored_digest(server.db_url) == before
+    # a chunked body within the limit is read as usual
+    r = httpx.post(f"{server.base}/api/p/{token}/consent", content=iter([b'{"agree"', b": true}"]),
+                   headers={"Content-Type": "application/json"})
+    assert r.status_code == 200 and r.json()["step"] == "demographics"
+    assert httpx.get(server.base + "/healthz").status_code == 200
+
+
+@pytest.mark.parametrize("value", [INT64, -INT64, 2**31, 10**30])
+def test_out_of_range_integers_are_422_not_500(server, value):
+    with httpx.Client(base_url=server.base) as c:
+        token = _join(server, c)
+        csrf = server.login(c)
+        before = stored_digest(server.db_url)
+        h = {"X-CSRF-Token": csrf}
+        calls = [
+            ("POST", f"/api/p/{token}/answers", {"trial_index": value, "q1": 1, "q2": 1}),
+            ("POST", f"/api/p/{token}/answers", {"trial_index": 0, "q1": value, "q2": 1}),
+            ("POST", f"/api/p/{token}/demographics", {"gender": "female", "age": value, "driving_licence": True}),
+            ("GET", f"/api/admin/studies/{value}", None),
+            ("POST", f"/api/admin/studies/{value}/status", {"status": "paused"}),
+            ("POST", f"/api/admin/studies/{value}/links", {"count": 1}),
+            ("GET", f"/api/admin/studies/{value}/links", None),
+            ("GET", f"/api/admin/studies/{value}/links.csv", None),
+            ("GET", f"/api/admin/studies/{value}/dashboard", None),
+            ("GET", f"/api/admin/studies/{value}/trials", None),
+            ("GET", f"/api/admin/studies/1/trials?offset={value}", None),
+            ("GET", f"/api/admin/trials/{value}", None),
+            ("GET", f"/api/admin/studies/{value}/export.zip", None),
+            ("GET", f"/api/admin/studies/{value}/report", None),
+            ("POST", "/api/admin/studies", {"shipped": "paper", "seed": value}),
+            ("POST", "/api/admin/studies/1/links", {"count": value}),
+        ]
+        for method, path, body in calls:
+            r = c.request(method, path, json=body, headers=h)
+            assert r.status_code == 422, (method, path, body, r.status_code, r.text)
+            assert r.json()["detail"]["code"] == "invalid"
+        assert stored_digest(server.db_url) == before
+        assert c.get("/healthz").status_code == 200  # the same keep-alive connection still works
+
+
+def test_every_integer_of_the_api_is_bounded_in_the_schema(server):
+    with httpx.Client(base_url=server.base) as c:
+        server.login(c)
+        schema = c.get("/openapi.json").json()
+    unbounded = []
+
+    def walk(node, where):
+        if isinstance(node, dict):
+            if node.get("type") == "integer" and ("maximum" not in node or "minimum" not in node):
+                unbounded.append(where)
+            for key, value in node.items():
+                walk(value, f"{where}.{key}")
+        elif isinstance(node, list):
+            for i, value in enumerate(node):
+                walk(value, f"{where}[{i}]")
+
+    for path, ops in schema["paths"].items():
+        for method, op in ops.items():
+            walk(op.get("parameters", []), f"{method.upper()} {path} parameters")
+    inputs = {name for name in schema["components"]["schemas"] if name.endswith("In")}
+    for name in inputs:
+        walk(schema["components"]["schemas"][name], name)
+    assert inputs and not unbounded, unbounded
+
+
+def _sessions(db_url: str) -> int:
+    db = Database(db_url)
+    try:
+        with db.session() as s:
+            return s.scalar(select(func.count()).select_from(AdminSession))
+    finally:
+        db.dispose()
+
+
+def test_logout_ends_the_session_on_the_server(server):
+    with httpx.Client(base_url=server.base) as c:
+        csrf = server.login(c)
+        copied = dict(c.cookies)
+        assert c.get("/api/admin/session").status_code == 200
+        n = _sessions(server.db_url)
+        assert c.post("/api/admin/logout", headers={"X-CSRF-Token": csrf}).status_code == 200
+        assert _sessions(server.db_url) == n - 1
+    with httpx.Client(base_url=server.base, cookies=copied) as replay:  # the cookie, kept by someone
+        r = replay.get("/api/admin/session")
+        assert r.status_code == 401 and r.json()["detail"]["code"] == "not_logged_in"
+        assert replay.post("/api/admin/studies/1/status", json={"status": "closed"},
+                           headers={"X-CSRF-Token": csrf}).status_code == 401
+        assert replay.get("/admin", follow_redirects=False).status_code == 303
+
+
+def test_api_docs_are_for_logged_in_experimenters(server):
+    with httpx.Client(base_url=server.base) as c:
+        assert c.get("/openapi.json").status_code == 401
+        for page in ("/docs", "/redoc"):
+            r = c.get(page, follow_redirects=False)
+            assert r.status_code == 303 and r.headers["location"].startswith("/admin/login")
+        server.login(c)
+        assert "/api/admin/studies" in c.get("/openapi.json").json()["paths"]
+        for page in ("/docs", "/redoc"):
+            r = c.get(page)
+            assert r.status_code == 200 and "/openapi.json" in r.text
+            assert "frame-ancestors 'none'" in r.headers["content-security-policy"]
+            assert "'unsafe-inline'" not in r.headers["content-security-policy"].split("script-src")[1].split(";")[0]
+
+
+@pytest.mark.parametrize(("setting", "code"), [("off", 404), ("public", 200)])
+def test_api_docs_setting(tmp_path, setting, code):
+    from fastapi.testclient import TestClient
+
+    from server.api.app import create_app
+    from server.settings import Settings
+
+    app = create_app(Settings(db_url=f"sqlite:///{tmp_path / 's.sqlite'}", pool_size=0, secret_key="k",
+                              api_docs=setting), world="kinematic", announce=lambda _line: None)
+    with TestClient(app) as c:
+        assert c.get("/openapi.json").status_code == code
+        assert c.get("/docs", follow_redirects=False).status_code == code
+        assert c.get("/redoc", follow_redirects=False).status_code == code
