@@ -93,19 +93,37 @@ def serve(tmp_path: Path, *args: str, protocol: Protocol | None = None, env: dic
             proc.wait(5)
 
 
-def stored_digest(db_url: str, skip: frozenset[tuple[str, str]] = frozenset()) -> str:
-    """A digest of every stored row (every table, ordered), less the (table, column)s in ``skip``."""
+def stored_rows(db_url: str, skip: frozenset[tuple[str, str]] = frozenset()) -> dict[str, list[str]]:
+    """Every stored row (every table, ordered, as text), less the (table, column)s in ``skip``."""
     engine = create_engine(db_url)
     try:
-        h = hashlib.sha256()
+        out = {}
         with engine.connect() as conn:
             for table in sorted(inspect(conn).get_table_names()):
                 cols = [f'"{c["name"]}"' for c in inspect(conn).get_columns(table)
                         if (table, c["name"]) not in skip]
                 rows = conn.execute(text(f'SELECT {", ".join(cols)} FROM "{table}"')).all()
-                h.update(table.encode())
-                for row in sorted(repr(tuple(r)) for r in rows):
-                    h.update(row.encode())
-        return h.hexdigest()
+                out[table] = sorted(repr(tuple(r)) for r in rows)
+        return out
     finally:
         engine.dispose()
+
+
+def stored_digest(db_url: str, skip: frozenset[tuple[str, str]] = frozenset()) -> str:
+    """A digest of `stored_rows`."""
+    h = hashlib.sha256()
+    for table, rows in stored_rows(db_url, skip).items():
+        h.update(table.encode())
+        for row in rows:
+            h.update(row.encode())
+    return h.hexdigest()
+
+
+def changed(before: dict[str, list[str]], after: dict[str, list[str]]) -> dict[str, tuple[list[str], list[str]]]:
+    """Per table: (rows gone, rows new) where they differ."""
+    out = {}
+    for table in sorted(set(before) | set(after)):
+        b, a = set(before.get(table, [])), set(after.get(table, []))
+        if a != b:
+            out[table] = (sorted(b - a), sorted(a - b))
+    return out
