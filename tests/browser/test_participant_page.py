@@ -55,8 +55,8 @@ def test_a_participant_takes_part_in_the_browser(browser, tmp_path):
 
         # the practice drive: wait until both cars move, then look at the canvas
         page.wait_for_selector("canvas#road", state="visible", timeout=30_000)
-        page.wait_for_function("document.querySelector('#hud-distance') && "
-                               "/\\d/.test(document.querySelector('#hud-distance').textContent)", timeout=30_000)
+        # (selectors, not a JavaScript predicate: the page's Content-Security-Policy forbids eval)
+        page.wait_for_selector("#hud-distance:text-matches('[0-9]')", timeout=30_000)
         page.keyboard.down("ArrowUp")
         page.wait_for_timeout(1500)
         shot = np.array(Image.open(io.BytesIO(page.locator("canvas#road").screenshot())).convert("RGB"))

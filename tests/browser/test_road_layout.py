@@ -97,7 +97,7 @@ def _reach_the_drive(page, server) -> dict:
     page.check("#licence-yes")
     page.click("#demographics-submit")
     page.wait_for_selector("canvas#preview-road")
-    page.wait_for_function("document.querySelector('#preview-road').dataset.layout")
+    page.wait_for_selector("canvas#preview-road[data-layout]", state="attached")
     # the indicator blinks: look at a few pictures until one shows it lit
     lit = 0
     for _ in range(8):
@@ -111,8 +111,8 @@ def _reach_the_drive(page, server) -> dict:
     page.click("#instructions-start")
     # the start state is drawn before and during the countdown (the protocol's countdown is 3 s here)
     page.wait_for_selector("#countdown:not([hidden])", timeout=30_000)
-    page.wait_for_function("document.querySelector('#hud-distance') && "
-                           "/\\d/.test(document.querySelector('#hud-distance').textContent)", timeout=30_000)
+    # (selectors, not a JavaScript predicate: the page's Content-Security-Policy forbids eval)
+    page.wait_for_selector("#hud-distance:text-matches('[0-9]')", timeout=30_000)
     return preview
 
 
