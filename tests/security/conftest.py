@@ -20,6 +20,7 @@ from sqlalchemy import create_engine, inspect, text
 from server.auth import hash_password
 from server.db import Database, queries
 from study_protocol.schema import Protocol
+from tests.browser.conftest import browser  # noqa: F401  (the headless Chromium fixture)
 from tests.integration.live_server import free_port
 
 USERNAME, PASSWORD = "erin", "a long enough password"

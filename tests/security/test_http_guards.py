@@ -223,3 +223,31 @@ def test_api_docs_setting(tmp_path, setting, code):
         assert c.get("/openapi.json").status_code == code
         assert c.get("/docs", follow_redirects=False).status_code == code
         assert c.get("/redoc", follow_redirects=False).status_code == code
+
+
+def _csp(headers) -> dict[str, str]:
+    policy = headers["content-security-policy"]
+    return {part.split()[0]: part for part in (p.strip() for p in policy.split(";")) if part}
+
+
+def test_every_page_sends_a_strict_csp_and_the_frame_headers(server):
+    with httpx.Client(base_url=server.base) as c:
+        token = _join(server, c)
+        pages = {"landing": c.get("/"), "participant": c.get(f"/p/{token}"), "bad link": c.get("/p/nope"),
+                 "bad study link": c.get("/join/nope"), "admin login": c.get("/admin/login"),
+                 "script": c.get("/web/participant/app.js"), "api": c.get(f"/api/p/{token}/state")}
+        server.login(c)
+        pages |= {"admin": c.get("/admin"), "docs": c.get("/docs"), "redoc": c.get("/redoc")}
+    for name, r in pages.items():
+        assert r.status_code in (200, 404), (name, r.status_code)
+        assert r.headers["x-frame-options"] == "DENY", name
+        assert r.headers["x-content-type-options"] == "nosniff", name
+        assert r.headers["referrer-policy"] in ("same-origin", "no-referrer"), name
+        csp = _csp(r.headers)
+        assert csp["frame-ancestors"] == "frame-ancestors 'none'", name
+        script = csp.get("script-src", csp.get("default-src"))
+        assert "'unsafe-inline'" not in script and "'unsafe-eval'" not in script and "*" not in script, (name, script)
+        assert csp.get("object-src", csp["default-src"]).endswith("'none'"), name
+        if name not in ("docs", "redoc"):  # the API docs' pages take their code and styles from a CDN
+            assert "'unsafe-inline'" not in csp.get("style-src", ""), name
+            assert "https:" not in r.headers["content-security-policy"], name
