@@ -55,6 +55,8 @@ PAUSED_SLACK_S = 15.0  # waiting while paused: the grace period plus this
 CLOSE_TRIAL_OVER, CLOSE_REPLACED, CLOSE_UNKNOWN, CLOSE_NOT_DRIVING, CLOSE_FINISHED = 1000, 4000, 4404, 4409, 4410
 
 
+FINAL_STEPS = ("debrief", "declined", "screened_out")
+
 class BotError(RuntimeError):
     """The session could not be played (the message says where it stopped)."""
 
@@ -79,7 +81,7 @@ class TrialLog:
 @dataclass
 class BotResult:
     token: str
-    step: str  # where the session ended: debrief (or declined)
+    step: str  # where the session ended: debrief (or declined, or screened_out by the protocol's eligibility)
     completion_code: str | None
     trials: list[TrialLog] = field(default_factory=list)
     seconds: float = 0.0
@@ -206,6 +208,7 @@ class SessionBot:
         return location.rsplit("/p/", 1)[1].split("?")[0]
 
     # --- the session --------------------------------------------------------------------------
+    # where a session ends: the debrief, declined consent, or screened out after the demographics
     async def run(self) -> BotResult:
         start = time.monotonic()
         person = np.random.default_rng(_sub_seed(self.seed, 0))
@@ -215,7 +218,7 @@ class SessionBot:
                 self.token = await self._join()
             state = await self._api("GET", "state")
             seen: dict[tuple, int] = {}
-            while state["step"] not in ("debrief", "declined"):
+            while state["step"] not in FINAL_STEPS:
                 where = (state["step"], state["trial_index"])
                 seen[where] = seen.get(where, 0) + 1
                 if seen[where] > MAX_FAILURES:
