@@ -61,15 +61,27 @@ class Run:
                 + (f", {', '.join(stress)}" if stress else ""))
 
 
-def grid(quick: bool) -> list[Run]:
-    runs = [Run(m, r) for m in MODELS for r in (True, False)]
-    # The layers side by side, on a cooperative and a passive human, and under stress.
-    for safety in ("none", "one-step"):
-        runs += [Run("gap", True, safety), Run("keep", False, safety)]
-    for safety in ("viable", "one-step", "none"):
-        runs += [Run("gap", True, safety, delay_s=0.7), Run("gap", True, safety, noise=0.05),
-                 Run("collaborative", True, safety, delay_s=0.7), Run("collaborative", True, safety, noise=0.05)]
-    runs += [Run("gap", True, world="sumo"), Run("keep", False, world="sumo")]
+SETS = ("models", "layers", "stress", "stress-noreflex", "sumo")
+
+
+def grid(sets: tuple[str, ...] = SETS) -> list[Run]:
+    runs = []
+    if "models" in sets:  # every human model, reflex on and off, under the chosen layer
+        runs += [Run(m, r) for m in MODELS for r in (True, False)]
+    if "layers" in sets:  # the layers side by side, on a cooperative and on a passive human
+        for safety in ("none", "one-step"):
+            runs += [Run("gap", True, safety), Run("keep", False, safety)]
+    if "stress" in sets:  # a slow human (0.7 s reaction) and a noisy one (5 % random actions)
+        for safety in ("viable", "one-step"):
+            runs += [Run("gap", True, safety, delay_s=0.7), Run("gap", True, safety, noise=0.05),
+                     Run("collaborative", True, safety, delay_s=0.7),
+                     Run("collaborative", True, safety, noise=0.05)]
+    if "stress-noreflex" in sets:  # the same stress on humans without the reflex
+        for safety in ("viable", "one-step"):
+            runs += [Run(m, False, safety, delay_s=0.7) for m in ("gap", "collaborative")]
+            runs += [Run(m, False, safety, noise=0.05) for m in ("gap", "collaborative")]
+    if "sumo" in sets:
+        runs += [Run("keep", False, world="sumo"), Run("gap", True, world="sumo")]
     return runs
 
 
@@ -190,12 +202,17 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--quick", action="store_true", help="3 participants per run")
     ap.add_argument("--only", help="only runs of this human model")
+    ap.add_argument("--set", action="append", choices=SETS, help="only these sets of runs (repeatable)")
     ap.add_argument("--world", choices=("kinematic", "sumo"), help="only runs on this world")
     ap.add_argument("--out", default="fidelity.json")
     args = ap.parse_args()
     n = 3 if args.quick else args.participants
-    runs = [r for r in grid(args.quick) if (args.only in (None, r.model)) and (args.world in (None, r.world))]
+    runs = [r for r in grid(tuple(args.set or SETS))
+            if (args.only in (None, r.model)) and (args.world in (None, r.world))]
     results = []
+    meta = {"date": datetime.date.today().isoformat(), "machine": f"{platform.processor() or platform.machine()}, "
+            f"{os.cpu_count()} cores", "python": platform.python_version(), "participants": n,
+            "seed": args.seed, "command": "python benchmarks/fidelity.py " + " ".join(sys.argv[1:])}
     ctx = mp.get_context("spawn")
     with ctx.Pool(args.jobs) as pool:
         for run in runs:
@@ -206,11 +223,8 @@ def main() -> None:
             s.update(name=run.name, run=run.__dict__, seconds=round(time.perf_counter() - start, 1))
             results.append(s)
             print(markdown(run.name, s), flush=True)
-    meta = {"date": datetime.date.today().isoformat(), "machine": f"{platform.processor() or platform.machine()}, "
-            f"{os.cpu_count()} cores", "python": platform.python_version(), "participants": n,
-            "seed": args.seed, "command": "python benchmarks/fidelity.py " + " ".join(sys.argv[1:])}
-    with open(args.out, "w") as f:
-        json.dump({"meta": meta, "runs": results}, f, indent=1)
+            with open(args.out, "w") as f:  # after every run: a long grid keeps what it measured
+                json.dump({"meta": meta, "runs": results}, f, indent=1)
 
 
 if __name__ == "__main__":
