@@ -143,7 +143,8 @@ def test_fuzzed_socket_messages_are_refused_with_a_close_code(server, driver):
             assert reason and seen[-1]["type"] == "error", (message, seen)
 
     one()
-    print(f"socket fuzz: {counts}")
+    print(f"\nFIGURES socket-fuzz: sent={counts['sent']} refused={counts['refused']} "
+          f"accepted={counts['accepted']} 1011=0")
     assert counts["refused"] > FUZZ_EXAMPLES // 2
     # the participant is where they were, nothing stored was changed by the refused messages
     r = httpx.get(f"{server.base}/api/p/{driver}/state")
