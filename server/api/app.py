@@ -37,6 +37,12 @@ def ensure_default_study(db: Database) -> list[Study]:
         return list(studies)
 
 
+def _recover(db: Database) -> int:
+    """Start-up recovery, one transaction: open trials stored aborted, stuck participants moved on."""
+    with db.session() as s:
+        return flow.abandon_open_trials(s)
+
+
 def create_app(settings: Settings | None = None, *, world: str = "sumo", announce=print) -> FastAPI:
     settings = settings or Settings()
 
@@ -46,10 +52,10 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
         await asyncio.to_thread(db.upgrade)
         studies = await asyncio.to_thread(ensure_default_study, db)
         await asyncio.to_thread(admin.first_run_hint, db)
-        with db.session() as s:
-            abandoned = flow.abandon_open_trials(s)
+        abandoned = await asyncio.to_thread(_recover, db)
         if abandoned:
-            log.warning("%d trial(s) left open by an earlier run were stored as aborted", abandoned)
+            log.warning("%d participant(s) left in a trial by an earlier run were moved on (open trials "
+                        "stored as aborted)", abandoned)
         pool = WorkerPool(settings.db_url, size=settings.pool_size)
         await pool.start()
         app.state.db, app.state.pool = db, pool

@@ -1,0 +1,97 @@
+"""A trial's outcome and its participant's step change together (issue 13, point 1), on both backends."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from server.db import Database
+from server.db import queries as q
+from server.db.models import Event, Participant, Trial
+from server.runtime import flow
+from server.runtime.sessions import SessionManager
+from tests.faults.conftest import BACKENDS
+
+
+@pytest.fixture(params=BACKENDS)
+def db(request, new_db):
+    database = Database(new_db(request.param))
+    database.upgrade()
+    yield database
+    database.dispose()
+
+
+def _at_trial(db: Database, protocol) -> tuple[int, str]:
+    with db.session() as s:
+        study = q.create_study(s, protocol, seed=5, status="open")
+        p = q.create_participant(s, study)
+        p.step, p.current_trial_index = flow.TRIAL, 0
+        return p.id, p.token
+
+
+def _stuck(db: Database, pid: int) -> int:
+    """What a worker did before the fix: the trial stored aborted, the participant left at it."""
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
+        q.finish_trial(s, trial.id, None, outcome="aborted")
+        return trial.id
+
+
+def test_end_trial_moves_the_step_in_the_same_transaction(db, protocol):
+    pid, _ = _at_trial(db, protocol)
+    with db.session() as s:
+        trial = flow.begin_trial(s, s.get(Participant, pid), planner_mode="exact", world="kinematic")
+    with db.session() as s:
+        flow.end_trial(s, trial.id, None, outcome="aborted", reason="the session worker failed")
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        assert (p.step, p.current_trial_index) == (flow.TRIAL, 1)
+        assert s.get(Trial, trial.id).outcome == "aborted"
+        assert [(e.kind, e.detail) for e in q.events_of(s, p)] == [("abort", "the session worker failed")]
+    with db.session() as s:  # a second ending (recovery after the worker) changes nothing
+        flow.end_trial(s, trial.id, None, outcome="aborted", reason="server restarted")
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        assert (p.step, p.current_trial_index) == (flow.TRIAL, 1)
+        assert len(s.query(Event).all()) == 1
+
+
+def test_an_end_that_cannot_be_stored_leaves_the_step_too(db, protocol):
+    pid, _ = _at_trial(db, protocol)
+    with db.session() as s:
+        trial = flow.begin_trial(s, s.get(Participant, pid), planner_mode="exact", world="kinematic")
+    with pytest.raises(RuntimeError), db.session() as s:
+        flow.end_trial(s, trial.id, None, outcome="aborted")
+        raise RuntimeError("the commit fails")
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        assert (p.step, p.current_trial_index, s.get(Trial, trial.id).outcome) == (flow.TRIAL, 0, None)
+
+
+def test_start_up_recovery_moves_a_participant_whose_trial_has_an_outcome(db, protocol):
+    pid, _ = _at_trial(db, protocol)
+    _stuck(db, pid)
+    with db.session() as s:
+        assert flow.abandon_open_trials(s) == 1
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        assert (p.step, p.current_trial_index) == (flow.TRIAL, 1)
+        assert flow.abandon_open_trials(s) == 0
+
+
+def test_a_socket_at_an_ended_trial_repairs_the_step_for_good(db, protocol):
+    """`SessionManager._begin` refuses the socket (the trial is over) and keeps the repair."""
+    pid, token = _at_trial(db, protocol)
+    _stuck(db, pid)
+    manager = SessionManager(db, pool=None, world="kinematic")
+    with pytest.raises(flow.FlowError) as err:
+        manager._begin(token)
+    assert err.value.status == 409 and err.value.step == flow.TRIAL
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        assert (p.step, p.current_trial_index) == (flow.TRIAL, 1)
+    pid2, public_id, trial_id, spec, _ = manager._begin(token)  # the next socket drives trial 1
+    assert (pid2, spec.index) == (pid, 1)
+    asyncio.run(asyncio.sleep(0))
