@@ -43,6 +43,8 @@ def test_a_concurrent_burst_of_wrong_logins_is_limited(tmp_path):
 
         with ThreadPoolExecutor(30) as pool:
             codes = list(pool.map(wrong, range(30)))
+        print(f"\nFIGURES login-burst: sent=30 401={codes.count(401)} 429={codes.count(429)} "
+              f"5xx={sum(c >= 500 for c in codes)}")
         assert codes.count(401) == LOGIN_MAX_FAILURES and codes.count(429) == 30 - LOGIN_MAX_FAILURES, codes
         # the right password is refused too until the window has passed: the burst gained nothing
         r = httpx.post(srv.base + "/api/admin/login", json={"username": USERNAME, "password": PASSWORD})
@@ -102,6 +104,7 @@ def test_a_chunked_oversized_body_is_refused_on_the_bytes_read(server):
     before = stored_digest(server.db_url)
     for path in ("/api/admin/login", f"/api/p/{token}/consent"):
         status, sent = _chunked_upload(server.base, path, 20 * 1024 * 1024)
+        print(f"\nFIGURES chunked-body: {path.split('/')[-1]} status={status} sent_before_answer={sent}")
         assert status == 413
         assert sent < 20 * 1024 * 1024  # answered before the 20 MB were all sent
     assert stored_digest(server.db_url) == before
@@ -141,6 +144,7 @@ def test_out_of_range_integers_are_422_not_500(server, value):
             r = c.request(method, path, json=body, headers=h)
             assert r.status_code == 422, (method, path, body, r.status_code, r.text)
             assert r.json()["detail"]["code"] == "invalid"
+        print(f"\nFIGURES int-bounds: value={value} sent={len(calls)} 422={len(calls)}")
         assert stored_digest(server.db_url) == before
         assert c.get("/healthz").status_code == 200  # the same keep-alive connection still works
 

@@ -72,6 +72,7 @@ def test_a_socket_from_another_site_is_refused(server, driver):
     for origin in ("http://evil.example", "http://127.0.0.1.evil.example", "null"):
         with connect(url, origin=origin) as ws:
             code, reason, seen = _closed(ws)
+        print(f"\nFIGURES cross-origin-socket: origin={origin} close={code}")
         assert code == 4403 and "another site" in reason, (origin, code, reason)
         assert seen == [{"type": "error", "code": "origin", "message": "another site's page may not drive"}]
 

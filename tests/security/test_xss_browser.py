@@ -150,6 +150,7 @@ def test_no_payload_runs_on_any_page(xss_context, tmp_path):
         api.close()
         assert "Traceback" not in srv.log()
     ran = {name: n for name, (n, _shown) in seen.items() if n}
+    print(f"\nFIGURES xss: pages={len(seen)} payloads_ran={sum(n for n, _s in seen.values())}")
     assert not ran, f"payloads ran on: {ran}"
     shown = {name for name, (_n, s) in seen.items() if s}
     # the payloads' text is on the page (escaped), so each page did show its field

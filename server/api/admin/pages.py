@@ -15,10 +15,9 @@ from server.api.admin.security import DOCUMENTED, AdminPageRoute, CurrentAdmin, 
 from server.web_files import WEB_DIR
 
 ADMIN_DIR = WEB_DIR / "admin"
+# the Content-Security-Policy is the app's strict default (server/api/guards.py, with the socket origins)
 PAGE_HEADERS = {
     "Cache-Control": "no-store",
-    "Content-Security-Policy": "default-src 'self'; img-src 'self' data: blob:; object-src 'none'; "
-                               "base-uri 'none'; frame-ancestors 'none'; form-action 'self'",
     "X-Frame-Options": "DENY",
     "X-Content-Type-Options": "nosniff",
     "Referrer-Policy": "same-origin",
