@@ -9,10 +9,11 @@ tick before (k - 1), when they did not:
 - Otherwise they were in one lateral band, one behind the other, and the gap closed along the road:
   to blame is the rear car, whose speed closed it, unless the front car entered the band (turned
   into it) at the band's last entry and the rear car could not have escaped from there: then the
-  front car cut in too close. The rear car "could have escaped" when holding one action from the
-  entry on (braking, or turning either way; a turn stops at the road's edge) keeps it apart from the
-  front car's actual positions up to tick k. A rear car that turned into the band behind the front
-  car is to blame itself (both cars entering at once: both).
+  front car cut in too close. The rear car "could have escaped" when, after a driver's reaction time
+  (`REACTION_S`, keeping its speed and lane meanwhile, as a participant who has not yet reacted),
+  holding one action (braking, or turning either way; a turn stops at the road's edge) keeps it apart
+  from the front car's actual positions up to tick k. A rear car that turned into the band behind the
+  front car is to blame itself (both cars entering at once: both).
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ from server.sim.model import Action, CarState, TaskModel
 Cause = Literal["robot", "human", "both"]
 CAUSES: tuple[str, ...] = ("robot", "human", "both")
 _TURNS = ("left", "right")
+# [s] a driver's reaction time when judging whether the rear car could have escaped a cut-in (the
+# response time of responsibility-sensitive safety); a judgement of the rule, not of the task model
+REACTION_S = 1.0
 
 
 def _turned_toward(me0: CarState, me1: CarState, action: str | None, other0: CarState) -> bool:
@@ -38,11 +42,14 @@ def _apart_laterally(model: TaskModel, h: CarState, r: CarState) -> bool:
 
 
 def _could_escape(model: TaskModel, rear: CarState, front_path: Sequence[CarState]) -> bool:
-    """Some held action of the rear car keeps it apart from the front car along `front_path`."""
+    """After the reaction time at its speed, some held action of the rear car keeps it apart from the
+    front car along `front_path`."""
+    react = round(REACTION_S / model.dt)
     for action in (Action.DECELERATE, Action.LEFT, Action.RIGHT):
         car, ok = rear, True
-        for front in front_path:
-            a = action if model.is_allowed(car, action) else Action.STAY
+        for k, front in enumerate(front_path):
+            a = Action.STAY if k < react else action
+            a = a if model.is_allowed(car, a) else Action.STAY
             car = model.step(car, a)
             if model.collide(car, front):
                 ok = False

@@ -89,3 +89,20 @@ def test_a_rear_car_that_turned_in_behind_is_to_blame(model):
     ticks = drive(model, human, robot, [Action.LEFT] * 7 + [Action.STAY], [Action.STAY])
     assert ticks[-1].collision
     assert collision_cause(model, ticks) == "human"
+
+
+def test_a_close_cut_in_before_a_participant_who_holds_still_is_the_robots(model, monkeypatch):
+    # The robot turns in 1.5 m ahead of the human's bumper at 1 m/s less. Braking at once would have
+    # saved the human, but no driver reacts at once: within the reaction time the gap is gone.
+    from server.sim.attribution import REACTION_S
+
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(model.car_length + 1.5, model.lane_centre(1) - 1.0, 14.0)
+    ticks = drive(model, human, robot, [Action.STAY], [Action.RIGHT] * 7 + [Action.STAY])
+    assert ticks[-1].collision
+    hit_after = ticks[-1].human.y / human.v  # [s] from the start, the human keeping its speed
+    assert hit_after < REACTION_S + 1.0  # contact came within about a reaction time of the cut-in
+    assert collision_cause(model, ticks) == "robot"
+    # a driver who reacted at once would have escaped by braking; the reaction time makes it the robot's
+    monkeypatch.setattr("server.sim.attribution.REACTION_S", 0.0)
+    assert collision_cause(model, ticks) == "human"
