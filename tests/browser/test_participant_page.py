@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from server.db import queries
+from tests.browser.pages import join_and_answer_demographics
 from tests.integration.live_server import live_server, quick_protocol
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
@@ -45,12 +46,7 @@ def test_a_participant_takes_part_in_the_browser(browser, tmp_path):
         page = browser.new_page(viewport={"width": 1280, "height": 720})
         errors: list[str] = []
         page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(server.base + server.study_link + "?label=browser")
-        page.click("#consent-agree")
-        page.select_option("#gender", "female")
-        page.fill("#age", "29")
-        page.check("#licence-yes")
-        page.click("#demographics-submit")
+        join_and_answer_demographics(page, server.base + server.study_link + "?label=browser")
         page.click("#instructions-start")
 
         # the practice drive: wait until both cars move, then look at the canvas

@@ -7,6 +7,7 @@ from __future__ import annotations
 import pytest
 
 from server.db import queries
+from tests.browser.pages import join_and_answer_demographics
 from tests.integration.live_server import live_server, quick_protocol
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
@@ -28,12 +29,7 @@ def test_a_participant_who_presses_nothing_is_never_hit(browser, tmp_path):
         page = browser.new_page(viewport={"width": 1280, "height": 720})
         errors: list[str] = []
         page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(server.base + server.study_link + "?label=passive")
-        page.click("#consent-agree")
-        page.select_option("#gender", "male")
-        page.fill("#age", "41")
-        page.check("#licence-yes")
-        page.click("#demographics-submit")
+        join_and_answer_demographics(page, server.base + server.study_link + "?label=passive", gender="male", age=41)
         page.click("#instructions-start")
         _wait_out_the_drive_and_answer(page)  # the practice drive
         _wait_out_the_drive_and_answer(page)  # the first analysed drive

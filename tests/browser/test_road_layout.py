@@ -17,6 +17,7 @@ from PIL import Image
 
 from study_protocol import load_protocol
 from study_protocol.schema import StartState
+from tests.browser.pages import join_and_answer_demographics
 from tests.integration.live_server import live_server, quick_protocol
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
@@ -90,12 +91,7 @@ def _canvas_pixels(page, selector: str) -> np.ndarray:
 def _reach_the_drive(page, server) -> dict:
     """Join, answer, look at the instructions' picture, start the practice drive; returns what the
     picture's renderer reported."""
-    page.goto(server.base + server.study_link)
-    page.click("#consent-agree")
-    page.select_option("#gender", "female")
-    page.fill("#age", "29")
-    page.check("#licence-yes")
-    page.click("#demographics-submit")
+    join_and_answer_demographics(page, server.base + server.study_link)
     page.wait_for_selector("canvas#preview-road")
     page.wait_for_selector("canvas#preview-road[data-layout]", state="attached")
     # the indicator blinks: look at a few pictures until one shows it lit

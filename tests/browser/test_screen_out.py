@@ -11,6 +11,7 @@ from server.auth import hash_password
 from server.db import queries
 from server.db.models import Event, Participant, Trial
 from server.runtime import flow
+from tests.browser.pages import join_and_answer_demographics
 from tests.integration.live_server import live_server
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
@@ -29,12 +30,8 @@ def test_no_licence_is_screened_out_and_the_dashboard_counts_it(browser, tmp_pat
         page.on("pageerror", lambda exc: errors.append(str(exc)))
         sockets: list[str] = []
         page.on("websocket", lambda ws: sockets.append(ws.url))
-        page.goto(server.base + server.study_link + "?label=no-licence")
-        page.click("#consent-agree")
-        page.select_option("#gender", "male")
-        page.fill("#age", "35")
-        page.check("#licence-no")
-        page.click("#demographics-submit")
+        join_and_answer_demographics(page, server.base + server.study_link + "?label=no-licence", gender="male",
+                                     age=35, licence=False)
 
         page.wait_for_selector("#completion-code")
         text = page.inner_text("main")
