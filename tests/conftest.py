@@ -27,3 +27,14 @@ def protocol():
 @pytest.fixture(scope="session")
 def model(protocol):
     return TaskModel.from_protocol(protocol)
+
+
+@pytest.fixture(scope="module")
+def sumo(model, protocol):
+    """A SUMO world for the tests of one module (libsumo holds one simulation per process: closed
+    at the module's end, so the next module can start its own)."""
+    from server.sim.sumo_world import SumoWorld
+
+    world = SumoWorld(model, protocol)
+    yield world
+    world.close()

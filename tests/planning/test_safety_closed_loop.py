@@ -10,17 +10,9 @@ import pytest
 from server.bots.drivers import make_driver
 from server.planning.robot import PlannerRobot
 from server.runtime.headless import run_trial
-from server.sim.sumo_world import SumoWorld
 from server.sim.world import KinematicWorld
 from study_protocol.schedule import draw_trial
 from study_protocol.schema import Condition
-
-
-@pytest.fixture(scope="module")
-def sumo(model, protocol):
-    world = SumoWorld(model, protocol)
-    yield world
-    world.close()
 
 
 def _trials(protocol, seeds):

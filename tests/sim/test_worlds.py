@@ -12,13 +12,6 @@ from server.sim.world import KinematicWorld, make_world
 TOL = 0.05  # [m] and [m/s]
 
 
-@pytest.fixture(scope="module")
-def sumo(model, protocol):
-    world = SumoWorld(model, protocol)
-    yield world
-    world.close()
-
-
 def _random_start(rng, model):
     human_lane = int(rng.integers(0, 2))
     human = CarState(0.0, model.lane_centre(human_lane), float(rng.uniform(5, 25)))
