@@ -267,11 +267,12 @@ def test_database_lock_during_a_drive_and_an_answer(make_server, backend):
             answers={srv.trial_id(token, 0): (2, 1)})
 
 
-def test_database_unavailable_past_the_bound(make_server):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_database_unavailable_past_the_bound(make_server, backend):
     """The database stays locked past the storage bound (here 2.5 s): the drive stops cleanly (no burst
     of frames), the participant is told, and once the lock goes the trial is stored aborted with every
     tick it ran and the participant is at the next trial."""
-    srv = make_server("sqlite", env={"MERGE_STUDY_STORE_BOUND_S": "2.5"})
+    srv = make_server(backend, env={"MERGE_STUDY_STORE_BOUND_S": "2.5"})
     _, token = srv.participant()
 
     async def go():
