@@ -69,7 +69,8 @@ def frame_data(model: TaskModel, tick: Tick, robot_goal: int, road_length_m: flo
 class TickWriter:
     """The worker's storage, off the 5 Hz loop: `add` hands a tick over and returns at once; a
     thread stores what was handed over at least every `every_s` (one transaction per batch) and
-    retries a batch the database refused, keeping it, so nothing handed over is dropped. `end`
+    retries a batch the database could not take (busy, locked, unreachable), keeping it, so nothing
+    handed over is dropped; an end the database refuses as wrong is refused to its waiter. `end`
     queues the trial's end after its last ticks (stored with them, in one transaction, together
     with the participant's next step) and waits until it is stored."""
 
@@ -80,6 +81,7 @@ class TickWriter:
         self._ticks: list[tuple[int, Tick, float]] = []  # (trial id, tick, monotonic time handed over)
         self._ends: list[tuple[int, object, str | None, str, threading.Event]] = []
         self._inflight: float | None = None  # handed-over time of the oldest tick being stored now
+        self._refused: dict[threading.Event, str] = {}  # ends the database refused for good, and why
         self._now = False
         self._busy = False
         self._closed = False
@@ -119,6 +121,10 @@ class TickWriter:
                 wait(min(left, 0.2))
             else:
                 done.wait(min(left, 0.2))
+        with self._cv:
+            refused = self._refused.pop(done, None)
+        if refused is not None:
+            raise RuntimeError(f"the end of trial {trial_id} was refused: {refused}")
         return True
 
     def drain(self, timeout_s: float) -> bool:
@@ -140,6 +146,8 @@ class TickWriter:
         self._thread.join(1.0)
 
     def _run(self) -> None:
+        from sqlalchemy.exc import InterfaceError, OperationalError
+
         from server.db import queries
         from server.runtime import flow
 
@@ -167,7 +175,7 @@ class TickWriter:
                         queries.add_ticks(s, trial_id, rows)
                     for trial_id, result, outcome, reason, _ in ends:
                         flow.end_trial(s, trial_id, result, outcome=outcome, reason=reason)
-            except Exception as exc:  # kept and tried again: the loop goes on without them
+            except (OperationalError, InterfaceError) as exc:  # busy, locked, gone: kept and tried again
                 self.failures += 1
                 log.warning("could not store %d tick(s) yet (%s: %s); retrying", len(ticks),
                             type(exc).__name__, " ".join(str(exc).split())[:200])
@@ -176,6 +184,17 @@ class TickWriter:
                     self._ends[:0] = ends
                     self._busy, self._inflight = False, None
                 time.sleep(RETRY_S)
+                continue
+            except Exception as exc:  # not the database's state but the request: never retried as is
+                log.exception("storing %d tick(s) and %d trial end(s) failed", len(ticks), len(ends))
+                with self._cv:
+                    if ends:  # the ticks again on their own; each end refused, its waiter told why
+                        self._ticks[:0] = ticks
+                        for *_, done in ends:
+                            self._refused[done] = f"{type(exc).__name__}: {exc}"
+                    self._busy, self._inflight = False, None
+                for *_, done in ends:
+                    done.set()
                 continue
             with self._cv:
                 self._busy, self._inflight = False, None

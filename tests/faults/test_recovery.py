@@ -95,3 +95,35 @@ def test_a_socket_at_an_ended_trial_repairs_the_step_for_good(db, protocol):
     pid2, public_id, trial_id, spec, _ = manager._begin(token)  # the next socket drives trial 1
     assert (pid2, spec.index) == (pid, 1)
     asyncio.run(asyncio.sleep(0))
+
+
+def test_the_tick_writer_stores_ticks_and_the_end_with_the_step_and_survives_a_refused_end(db, protocol):
+    """The worker's TickWriter: ticks handed over and the end reach the database together with the
+    participant's step; an end the database refuses (here: no such trial) is reported to its waiter
+    and does not jam the writer for the ticks and ends after it."""
+    from server.runtime.worker import TickWriter
+    from tests.db.scripted import run_scripted
+
+    pid, _ = _at_trial(db, protocol)
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
+        spec = flow.current_spec(p)
+    result, ticks = run_scripted(protocol, spec)
+    writer = TickWriter(db, every_s=0.2)
+    try:
+        for tick in ticks[:5]:
+            writer.add(trial.id, tick)
+        with pytest.raises(RuntimeError, match="refused"):
+            writer.end(10**6, None, "aborted", timeout_s=30)
+        for tick in ticks[5:]:
+            writer.add(trial.id, tick)
+        assert writer.end(trial.id, result, timeout_s=30)
+        assert writer.backlog_s() == 0.0
+    finally:
+        writer.close()
+    with db.session() as s:
+        assert len(q.ticks_of(s, trial.id)) == len(ticks)
+        assert s.get(Trial, trial.id).outcome == result.outcome
+        p = s.get(Participant, pid)
+        assert p.step == (flow.QUESTIONS if result.outcome != "aborted" else flow.TRIAL)
