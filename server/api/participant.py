@@ -113,9 +113,9 @@ def join(study_token: str, request: Request, db: DbDep):
             # a returning id resumes only in the browser its first visit was in (the cookie), or
             # with its own /p/ link: the study link and an id are not enough to take over a session
             return message_page("Already taking part", "This id is already taking part in the study. "
-                                "To continue, open the link of your first visit (the address starting with "
-                                "/p/ that the study page showed), or use the browser you started in.",
-                                status_code=409)
+                                "To continue, open the study in the browser you started in, or go to the "
+                                "address your browser showed on your first visit (it contains /p/ and a "
+                                "long code).", status_code=409)
         if p is None:
             p = queries.create_participant(s, study, label=label, external_id=external_id, simulated=simulated)
             queries.log_event(s, p, "joined", "study-wide link")
