@@ -26,10 +26,14 @@ pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
 
 
+TRIALS = 6  # analysed trials per session: whole sessions, each drive lasting its real time
+
+
 def fast_protocol():
-    """The paper's 18 trials on both road lengths, each short in real time: 1 s countdown, cars
-    starting near top speed (a 200 m road takes about 7 s) and an 8 s time cap."""
-    p = quick_protocol(countdown_s=1, time_cap_s=8.0, practice_road_m=100.0)
+    """The paper's protocol with 6 analysed trials on both road lengths, each short in real time:
+    1 s countdown, cars starting near top speed (a 200 m road takes about 7 s) and an 8 s time cap.
+    (With the safety layer no drive is cut short by the robot, so 18 trials took close to 3 min.)"""
+    p = quick_protocol(countdown_s=1, time_cap_s=8.0, practice_road_m=100.0, trials=TRIALS)
     start = p.start.model_copy(update={"human_speed_mps": 28.0, "robot_speed_mean_mps": 28.0,
                                        "robot_speed_sd_mps": 1.0, "robot_speed_min_mps": 25.0,
                                        "robot_speed_max_mps": p.dynamics.v_max_mps})
@@ -39,7 +43,8 @@ def fast_protocol():
 def test_three_bots_complete_whole_sessions_at_once(tmp_path):
     protocol = fast_protocol()
     model = TaskModel.from_protocol(protocol)
-    assert protocol.schedule.trials == 18 and sorted(protocol.conditions.road_lengths_m) == [100.0, 200.0]
+    assert protocol.schedule.trials == TRIALS and sorted(protocol.conditions.road_lengths_m) == [100.0, 200.0]
+    n = TRIALS + 1  # the practice trial first
     started = time.monotonic()
     with live_server(tmp_path, protocol=protocol, pool_size=3) as srv:
         # one bot through the command line, given the study link `serve` prints as its --url
@@ -52,16 +57,16 @@ def test_three_bots_complete_whole_sessions_at_once(tmp_path):
         elapsed = time.monotonic() - started
         assert cli.returncode == 0, err
         cli_result = json.loads(out.strip().splitlines()[-1])
-        print(f"\n3 bots x 19 trials took {elapsed:.0f} s")
+        print(f"\n3 bots x {n} trials took {elapsed:.0f} s")
 
         for r in results:
             assert isinstance(r, BotResult), r
         bots = {r.token: r for r in results}
         assert cli_result["step"] == "debrief" and cli_result["completion_code"]
-        assert len(cli_result["trials"]) == 19
+        assert len(cli_result["trials"]) == n
         for r in results:
             assert r.step == "debrief" and r.completion_code
-            assert [t.index for t in r.trials] == list(range(19))
+            assert [t.index for t in r.trials] == list(range(n))
             assert all(t.outcome in ("completed", "collision", "timeout") and t.answers for t in r.trials)
 
         db = srv.db()
@@ -70,13 +75,13 @@ def test_three_bots_complete_whole_sessions_at_once(tmp_path):
             assert len(participants) == 3
             assert sorted(p.label for p in participants) == ["bot:collaborative", "bot:gap", "bot:selfish"]
             assert all(p.simulated for p in participants)  # piloting bots stay out of the analysis
-            assert s.scalar(select(func.count()).select_from(Trial)) == 3 * 19
-            assert s.scalar(select(func.count()).select_from(Response)) == 3 * 19
+            assert s.scalar(select(func.count()).select_from(Trial)) == 3 * n
+            assert s.scalar(select(func.count()).select_from(Response)) == 3 * n
             for p in participants:
                 assert p.step == "debrief" and p.completed_at is not None and p.driving_licence
                 schedule = queries.schedule_of(p)
                 trials = queries.trials_of(s, p)
-                assert [t.index for t in trials] == [spec.index for spec in schedule] == list(range(19))
+                assert [t.index for t in trials] == [spec.index for spec in schedule] == list(range(n))
                 assert sum(t.practice for t in trials) == 1 and trials[0].practice
                 assert {t.road_length_m for t in trials[1:]} <= {100.0, 200.0}
                 bot = bots.get(p.token)
@@ -105,7 +110,7 @@ def test_three_bots_complete_whole_sessions_at_once(tmp_path):
                         assert (trial.response.q1, trial.response.q2) == (log.answers.q1, log.answers.q2)
                         assert trial.response.response_time_s == pytest.approx(log.answers.response_time_s)
                 assert held_any  # the bot's keys drove the car
-            assert s.scalar(select(func.count()).select_from(Tick)) > 3 * 19 * 2
+            assert s.scalar(select(func.count()).select_from(Tick)) > 3 * n * 2
         db.dispose()
 
 

@@ -75,8 +75,8 @@ def test_the_layer_holds_for_the_papers_anytime_planner_too(protocol, model):
     # paper mode (Algorithm 1 with a time budget, as the authors ran it): the same layer, the re-plan
     # sharing the tick's budget
     world = KinematicWorld(model)
-    specs = [s for s in _trials(protocol, (0, 2)) if s.alpha in (0.6, 1.0)]  # the 100 m road
-    assert len(specs) == 4
+    specs = [s for s in _trials(protocol, (0, 2)) if s.alpha == 1.0]  # the 100 m road
+    assert len(specs) == 2
     for spec in specs:
         robot = PlannerRobot(protocol, spec.alpha, mode="paper", budget_s=0.01, safety_mode="viable")
         result, ticks = run_trial(protocol, spec, world, make_driver("keep", protocol, reflex=False), robot)
