@@ -80,7 +80,9 @@ def test_paper_with_a_tiny_budget_reports_an_unproven_result(params):
     result = plan(params, human, robot, 0, 1, 0.6, horizon=6, mode="paper", budget_s=1e-4)
     assert not result.exact
     assert result.robot_action in Action
-    assert result.elapsed_ms < 1000
+    # the budget is spent before the search starts: it stops after its first expansion (no timing
+    # assertion: a loaded machine may take any time to build the trees)
+    assert result.nodes == 1
 
 
 def test_tree_states_equal_the_model_step_by_step(params):
