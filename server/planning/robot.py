@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from server.planning import safety
-from server.planning.planner import MODES, PlannerParams, PlanResult, plan
+from server.planning.planner import MODES, PlannerParams, PlanResult, _choose, plan
 from server.sim.control import Controller, Decision
 from server.sim.model import Action
 from server.sim.trial import Observation
@@ -76,8 +76,7 @@ class PlannerRobot(Controller):
         if chk.safe[result.robot_action]:
             return result.robot_action, result, record
         if safe_optimal:  # another optimal first action is safe: the tie broken among the safe ones
-            chosen = safe_optimal[int(self._rng.integers(len(safe_optimal)))] if (
-                len(safe_optimal) > 1 and self.params.tie_breaking == "random") else safe_optimal[0]
+            chosen = _choose(safe_optimal, self.params.tie_breaking, self._rng)
             return chosen, result, record
         record["safety_override"] = True
         if chk.safe.any():  # the best safe first action, by the exact value of the restricted problem

@@ -69,12 +69,17 @@ def _step(model: TaskModel, car: CarState, actions: np.ndarray) -> tuple[np.ndar
     return model.step_arrays(np.float64(car.y), np.float64(car.x), np.float64(car.v), actions)
 
 
+def _grid(car: CarState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The car's state on a (robot action, human action) grid, to step every action pair at once."""
+    return tuple(np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in car)
+
+
 def one_step_safe(model: TaskModel, human: CarState, robot: CarState) -> SafetyCheck:
     """Robot actions that, held one planner step, stay apart from every held allowed human action."""
     ha, ra = _allowed(model, human), _allowed(model, robot)
     acts = np.arange(N_ACTIONS)
-    hy, hx, hv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in human)
-    ry, rx, rv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in robot)
+    hy, hx, hv = _grid(human)
+    ry, rx, rv = _grid(robot)
     h_act, r_act = acts[None, :], acts[:, None]  # (robot action, human action)
     hit = np.zeros((N_ACTIONS, N_ACTIONS), dtype=bool)
     for _ in range(model.sim_steps_per_planner_step):
@@ -183,8 +188,8 @@ def apart_steps(model: TaskModel, human: CarState, robot: CarState, steps: int) 
     footprints touch against every allowed held human action (`steps + 1`: they stay apart)."""
     ha = _allowed(model, human)
     acts = np.arange(N_ACTIONS)
-    hy, hx, hv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in human)
-    ry, rx, rv = (np.full((N_ACTIONS, N_ACTIONS), c, dtype=float) for c in robot)
+    hy, hx, hv = _grid(human)
+    ry, rx, rv = _grid(robot)
     h_act, r_act = np.broadcast_to(acts[None, :], hy.shape), np.broadcast_to(acts[:, None], ry.shape)
     first = np.full((N_ACTIONS, N_ACTIONS), steps + 1)
     for k in range(1, steps + 1):
