@@ -1,14 +1,26 @@
 """Concurrent driving sessions against a real server: tick lateness, missed ticks, frame latency,
-server CPU and memory.
+CPU and memory (USS/PSS) per driver, and an arrival burst.
 
-    python benchmarks/sessions.py --sessions 5 10 20 30 [--world sumo]
+    python benchmarks/sessions.py --sessions 20 40 60 80 100 [--world sumo] [--start-method forkserver]
+    python benchmarks/sessions.py --burst 20 50 10      # 50 join within 10 s while 20 are driving
 
-For each N it starts `merge-study serve` on a free loopback port (N workers started ahead), runs N
-scripted participants through consent -> demographics -> instructions -> the practice trial over the
-WebSocket at the same time, then reads the server's tick timing (GET /api/ops/timing). Lateness is
-the worker's actual minus scheduled start of each tick; a tick a whole tick (0.2 s) late is missed.
-Frame latency is the client's receive time minus the frame's `sent_at` (same machine, same clock).
-Target (issue 5): 20 concurrent sessions with p99 lateness <= 20 ms and no missed tick.
+For each N it starts `merge-study serve` on a free loopback port (N idle workers started ahead,
+`--pool-size` to change that), runs N scripted participants through consent -> demographics ->
+instructions -> the practice trial (200 m) over the WebSocket at the same time (one asyncio client
+process on the same cores), changing keys every 2 s, then reads the server's tick timing
+(GET /api/ops/timing). Lateness is the worker's actual minus scheduled start of each tick; a tick a
+whole tick (0.2 s) late is missed. Frame latency is the client's receive time minus the frame's
+`sent_at` (same machine, same clock). CPU is the server, its fork server and its workers together
+(200 % = both cores). Memory is sampled once mid-drive, per process, from /proc/PID/smaps (psutil):
+USS (pages only that process holds) and PSS (shared pages divided among their sharers); RSS counts
+shared pages once per process and so overstates a fork server's children many times over.
+
+The burst run starts RUNNING drives, waits until they drive, then lets JOINING participants arrive
+spread evenly over WITHIN_S seconds, with the node's default pool (2 idle started ahead) so that
+the pool must grow under the load; it reports the lateness of every tick driven while the burst
+lasts (the running drives and the arrivals' own), and how long an arrival waited for its first frame.
+Targets (issue 14): 60 simultaneous drivers with p99 lateness <= 20 ms and no missed tick; memory
+per additional driver <= 30 MB USS; the burst keeps the running drives within the lateness target.
 """
 
 from __future__ import annotations
@@ -16,6 +28,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
+import platform
 import sys
 import tempfile
 import time
@@ -29,94 +43,246 @@ import websockets
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.integration.live_server import live_server, quick_protocol  # noqa: E402
 
+MB = 2**20
 
-async def one_session(base: str, ws_base: str, link: str, index: int, latencies: list[float],
-                      gaps: list[int]) -> str:
-    async with httpx.AsyncClient(base_url=base, timeout=30) as c:
+
+async def one_session(base: str, ws_base: str, link: str, index: int, stats: dict) -> str:
+    t_join = time.monotonic()
+    async with httpx.AsyncClient(base_url=base, timeout=60) as c:
         r = await c.get(link + f"?label=bench{index}", follow_redirects=False)
         token = r.headers["location"].rsplit("/", 1)[1]
         await c.post(f"/api/p/{token}/consent", json={"agree": True})
         await c.post(f"/api/p/{token}/demographics", json={"gender": "female", "age": 30, "driving_licence": True})
         await c.post(f"/api/p/{token}/instructions", json={})
-    async with websockets.connect(f"{ws_base}/ws/p/{token}") as ws:
-        last_tick, seq = None, 0
-        async for raw in ws:
-            now = time.time()
-            msg = json.loads(raw)
-            if msg["type"] == "frame":
-                if msg["tick"] > 0:
-                    latencies.append((now - msg["sent_at"]) * 1000.0)
-                if last_tick is not None and msg["tick"] > last_tick + 1:
-                    gaps.append(msg["tick"] - last_tick - 1)
-                last_tick = msg["tick"]
-                if msg["tick"] % 10 == 3:  # a key change every 2 s, as a person would
-                    seq += 1
-                    await ws.send(json.dumps({"type": "keys", "up": seq % 2 == 1, "seq": seq}))
-            elif msg["type"] == "trial_end":
-                return msg["outcome"]
-    return "closed"
+    for attempt in range(20):  # a busy node closes with 1013: try again, as the page does
+        try:
+            async with websockets.connect(f"{ws_base}/ws/p/{token}", open_timeout=60) as ws:
+                last_tick, seq = None, 0
+                async for raw in ws:
+                    now = time.time()
+                    msg = json.loads(raw)
+                    if msg["type"] == "frame":
+                        if last_tick is None:
+                            stats["first_frame_s"].append(time.monotonic() - t_join)
+                        if msg["tick"] > 0:
+                            stats["latency"].append((now - msg["sent_at"]) * 1000.0)
+                            stats["driving"].add(index)
+                        if last_tick is not None and msg["tick"] > last_tick + 1:
+                            stats["gaps"].append(msg["tick"] - last_tick - 1)
+                        last_tick = msg["tick"]
+                        if msg["tick"] % 10 == 3:  # a key change every 2 s, as a person would
+                            seq += 1
+                            await ws.send(json.dumps({"type": "keys", "up": seq % 2 == 1, "seq": seq}))
+                    elif msg["type"] == "trial_end":
+                        return msg["outcome"]
+                    elif msg["type"] == "error" and msg.get("code") == "busy":
+                        stats["busy"] += 1
+                await asyncio.sleep(0.5 + 0.5 * (attempt % 3))
+        except (OSError, websockets.WebSocketException):
+            await asyncio.sleep(1.0)
+    return "gave_up"
 
 
-def sample_server(proc: psutil.Process) -> tuple[float, float]:
-    procs = [proc] + proc.children(recursive=True)
-    cpu = sum(p.cpu_times().user + p.cpu_times().system for p in procs if p.is_running())
-    rss = sum(p.memory_info().rss for p in procs if p.is_running())
-    return cpu, rss
+def server_tree(proc: psutil.Process) -> list[psutil.Process]:
+    return [proc] + proc.children(recursive=True)
 
 
-def run(n: int, world: str) -> dict:
+def cpu_seconds(proc: psutil.Process) -> float:
+    total = 0.0
+    for p in server_tree(proc):
+        try:
+            t = p.cpu_times()
+            total += t.user + t.system
+        except psutil.Error:
+            pass
+    return total
+
+
+def memory(proc: psutil.Process) -> dict:
+    """USS/PSS/RSS of the server, its helpers and its workers, mid-drive."""
+    rows = []
+    for p in server_tree(proc):
+        try:
+            info = p.memory_full_info()
+            rows.append({"pid": p.pid, "ppid": p.ppid(), "uss": info.uss, "pss": info.pss, "rss": info.rss,
+                         "cpu": sum(p.cpu_times()[:2])})
+        except psutil.Error:
+            pass
+    server = next(r for r in rows if r["pid"] == proc.pid)
+    others = [r for r in rows if r["pid"] != proc.pid]
+    # workers: the processes holding a SUMO simulation are the busy ones; the fork server and the
+    # resource tracker are the small non-worker helpers (no worker is younger than the drive, so the
+    # busy workers are the N with the most CPU time)
+    return {"server": server, "others": others}
+
+
+def summarise_memory(mem: dict, n_busy: int) -> dict:
+    others = sorted(mem["others"], key=lambda r: r["cpu"], reverse=True)
+    busy = others[:n_busy]
+    total_uss = mem["server"]["uss"] + sum(r["uss"] for r in mem["others"])
+    total_pss = mem["server"]["pss"] + sum(r["pss"] for r in mem["others"])
+    total_rss = mem["server"]["rss"] + sum(r["rss"] for r in mem["others"])
+    return {
+        "processes": 1 + len(mem["others"]),
+        "uss_total_mb": total_uss / MB, "pss_total_mb": total_pss / MB, "rss_total_mb": total_rss / MB,
+        "busy_worker_uss_mb": float(np.median([r["uss"] for r in busy])) / MB if busy else float("nan"),
+        "busy_worker_pss_mb": float(np.median([r["pss"] for r in busy])) / MB if busy else float("nan"),
+        "server_uss_mb": mem["server"]["uss"] / MB,
+    }
+
+
+def _env(start_method: str) -> None:
+    os.environ["MERGE_STUDY_WORKER_START"] = start_method
+
+
+def run(n: int, world: str, pool_size: int | None, start_method: str) -> dict:
+    _env(start_method)
     with tempfile.TemporaryDirectory() as tmp:
         protocol = quick_protocol(countdown_s=1, practice_road_m=200.0)
-        with live_server(Path(tmp), protocol=protocol, pool_size=n, world=world, timeout_s=120) as srv:
+        pool = n if pool_size is None else pool_size
+        with live_server(Path(tmp), protocol=protocol, pool_size=pool, world=world, timeout_s=180) as srv:
             server = psutil.Process(srv.process.pid)
-            time.sleep(2.0 + 0.3 * n)  # let the pool finish starting
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:  # the pool has started its idle workers
+                h = httpx.get(srv.base + "/healthz").json()
+                if h["idle_workers"] >= pool and h.get("workers_starting", 0) == 0:
+                    break
+                time.sleep(0.5)
+            time.sleep(1.0)
+            idle_mem = summarise_memory(memory(server), 0)
             httpx.get(srv.base + "/api/ops/timing?reset=true")
-            cpu0, _ = sample_server(server)
+            cpu0 = cpu_seconds(server)
             t0 = time.monotonic()
-            latencies: list[float] = []
-            gaps: list[int] = []
-            peak_rss = 0.0
+            stats = {"latency": [], "gaps": [], "first_frame_s": [], "driving": set(), "busy": 0}
+            mem_mid: dict = {}
 
             async def main():
-                nonlocal peak_rss
-                tasks = [asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, latencies, gaps))
+                tasks = [asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, stats))
                          for i in range(n)]
+                sampled = False
                 while not all(t.done() for t in tasks):
-                    peak_rss = max(peak_rss, sample_server(server)[1])
                     await asyncio.sleep(0.5)
+                    if not sampled and len(stats["driving"]) >= n and time.monotonic() - t0 > 6:
+                        mem_mid.update(await asyncio.to_thread(lambda: memory(server)))
+                        sampled = True
                 return [t.result() for t in tasks]
 
             outcomes = asyncio.run(main())
             wall = time.monotonic() - t0
-            cpu1, _ = sample_server(server)
+            cpu1 = cpu_seconds(server)
             timing = httpx.get(srv.base + "/api/ops/timing").json()
-    lat = np.array(latencies) if latencies else np.array([np.nan])
+            health = httpx.get(srv.base + "/healthz").json()
+    lat = np.array(stats["latency"]) if stats["latency"] else np.array([np.nan])
+    mem = summarise_memory(mem_mid, n) if mem_mid else {}
     return {
-        "sessions": n, "world": world, "outcomes": {o: outcomes.count(o) for o in set(outcomes)},
+        "sessions": n, "world": world, "start_method": start_method, "pool_size": pool,
+        "outcomes": {o: outcomes.count(o) for o in set(outcomes)},
         "ticks": timing["ticks"], "lateness_p50_ms": timing.get("p50_ms"), "lateness_p99_ms": timing.get("p99_ms"),
-        "lateness_max_ms": timing.get("max_ms"), "missed_ticks": timing["missed"], "frame_gaps": sum(gaps),
+        "lateness_max_ms": timing.get("max_ms"), "missed_ticks": timing["missed"], "frame_gaps": sum(stats["gaps"]),
         "frame_latency_p50_ms": float(np.percentile(lat, 50)), "frame_latency_p99_ms": float(np.percentile(lat, 99)),
-        "server_cpu_percent": 100.0 * (cpu1 - cpu0) / wall, "server_rss_peak_mb": peak_rss / 2**20,
-        "wall_s": wall,
+        "cpu_percent": 100.0 * (cpu1 - cpu0) / wall, "wall_s": wall,
+        "workers_spawned": health.get("workers_spawned"),
+        "idle": idle_mem, **{f"mem_{k}": v for k, v in mem.items()},
     }
+
+
+def run_burst(running: int, joining: int, within_s: float, world: str, start_method: str,
+              pool_size: int = 2) -> dict:
+    _env(start_method)
+    with tempfile.TemporaryDirectory() as tmp:
+        protocol = quick_protocol(countdown_s=3, practice_road_m=200.0)
+        with live_server(Path(tmp), protocol=protocol, pool_size=pool_size, world=world, timeout_s=180) as srv:
+            server = psutil.Process(srv.process.pid)
+            time.sleep(3.0)
+            first = {"latency": [], "gaps": [], "first_frame_s": [], "driving": set(), "busy": 0}
+            burst = {"latency": [], "gaps": [], "first_frame_s": [], "driving": set(), "busy": 0}
+            window: dict = {}
+
+            async def main():
+                tasks = [asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, first))
+                         for i in range(running)]
+                while len(first["driving"]) < running:  # all of them driving
+                    await asyncio.sleep(0.2)
+                await asyncio.sleep(1.0)
+                await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing?reset=true")
+                window["cpu0"], window["t0"] = cpu_seconds(server), time.monotonic()
+                for j in range(joining):
+                    tasks.append(asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link,
+                                                                 running + j, burst)))
+                    await asyncio.sleep(within_s / joining)
+                # the burst lasts until the last arrival drives (or the first drives end)
+                while len(burst["driving"]) < joining and not all(t.done() for t in tasks[:running]):
+                    await asyncio.sleep(0.2)
+                window["t1"], window["cpu1"] = time.monotonic(), cpu_seconds(server)
+                r = await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing")
+                window["timing"] = r.json()
+                window["health"] = (await asyncio.to_thread(httpx.get, srv.base + "/healthz")).json()
+                return await asyncio.gather(*tasks)
+
+            outcomes = asyncio.run(main())
+    timing = window["timing"]
+    ff = np.array(burst["first_frame_s"]) if burst["first_frame_s"] else np.array([np.nan])
+    return {
+        "running": running, "joining": joining, "within_s": within_s, "start_method": start_method,
+        "outcomes": {o: outcomes.count(o) for o in set(outcomes)},
+        "burst_window_s": window["t1"] - window["t0"],
+        "ticks": timing["ticks"], "lateness_p50_ms": timing.get("p50_ms"), "lateness_p99_ms": timing.get("p99_ms"),
+        "lateness_max_ms": timing.get("max_ms"), "missed_ticks": timing["missed"],
+        "frame_gaps_running": sum(first["gaps"]), "frame_gaps_joining": sum(burst["gaps"]),
+        "first_frame_p50_s": float(np.percentile(ff, 50)), "first_frame_max_s": float(np.nanmax(ff)),
+        "busy_refusals": burst["busy"],
+        "cpu_percent": 100.0 * (window["cpu1"] - window["cpu0"]) / (window["t1"] - window["t0"]),
+        "workers_spawned": window["health"].get("workers_spawned"),
+    }
+
+
+def _fmt(v) -> str:
+    return f"{v:.1f}" if isinstance(v, float) else str(v)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sessions", type=int, nargs="+", default=[5, 10, 20])
+    ap.add_argument("--sessions", type=int, nargs="*", default=[])
     ap.add_argument("--world", default="sumo", choices=["sumo", "kinematic"])
+    ap.add_argument("--pool-size", type=int, default=None, help="idle workers started ahead (default: N)")
+    ap.add_argument("--start-method", default="forkserver", choices=["forkserver", "spawn"])
+    ap.add_argument("--burst", type=float, nargs=3, metavar=("RUNNING", "JOINING", "WITHIN_S"))
+    ap.add_argument("--json", type=Path, help="write every row as JSON here too")
     args = ap.parse_args()
-    rows = [run(n, args.world) for n in args.sessions]
-    cols = ["sessions", "ticks", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "missed_ticks",
-            "frame_gaps", "frame_latency_p50_ms", "frame_latency_p99_ms", "server_cpu_percent",
-            "server_rss_peak_mb"]
-    print("| " + " | ".join(cols) + " |")
-    print("|" + "---|" * len(cols))
-    for r in rows:
-        print("| " + " | ".join(f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
-    holding = [r["sessions"] for r in rows if (r["lateness_p99_ms"] or 0) <= 20 and r["missed_ticks"] == 0]
-    print(f"\nlargest N holding p99 <= 20 ms and no missed tick: {max(holding) if holding else 'none'}")
-    print(json.dumps(rows, indent=1), file=sys.stderr)
+    if not args.sessions and not args.burst:
+        args.sessions = [5, 10, 20]
+    load = os.getloadavg()
+    print(f"machine: {platform.processor() or platform.machine()}, {psutil.cpu_count()} logical cores, "
+          f"{psutil.virtual_memory().total / 2**30:.0f} GiB; load average at start {load[0]:.2f}; "
+          f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    rows, bursts = [], []
+    for n in args.sessions:
+        rows.append(run(n, args.world, args.pool_size, args.start_method))
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    if rows:
+        cols = ["sessions", "ticks", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "missed_ticks",
+                "frame_gaps", "frame_latency_p50_ms", "frame_latency_p99_ms", "cpu_percent",
+                "mem_busy_worker_uss_mb", "mem_busy_worker_pss_mb", "mem_uss_total_mb", "mem_pss_total_mb",
+                "mem_rss_total_mb", "mem_processes"]
+        print("| " + " | ".join(cols) + " |")
+        print("|" + "---|" * len(cols))
+        for r in rows:
+            print("| " + " | ".join(_fmt(r.get(c)) for c in cols) + " |")
+        if len(rows) > 1:
+            ns = np.array([r["sessions"] for r in rows], dtype=float)
+            uss = np.array([r.get("mem_uss_total_mb", np.nan) for r in rows])
+            pss = np.array([r.get("mem_pss_total_mb", np.nan) for r in rows])
+            print(f"\nmemory per additional driver (least-squares slope over N): "
+                  f"USS {np.polyfit(ns, uss, 1)[0]:.1f} MB, PSS {np.polyfit(ns, pss, 1)[0]:.1f} MB")
+        holding = [r["sessions"] for r in rows if (r["lateness_p99_ms"] or 0) <= 20 and r["missed_ticks"] == 0]
+        print(f"largest N holding p99 <= 20 ms and no missed tick: {max(holding) if holding else 'none'}")
+    if args.burst:
+        running, joining, within = args.burst
+        bursts.append(run_burst(int(running), int(joining), within, args.world, args.start_method))
+        b = bursts[-1]
+        print("\nburst: " + ", ".join(f"{k} {_fmt(v)}" for k, v in b.items()))
+    if args.json:
+        args.json.write_text(json.dumps({"sessions": rows, "bursts": bursts}, indent=1))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,12 @@ Fields:
 - ``host``, ``port``: where the HTTP server listens.
 - ``secret_key``: signs cookies; empty means generated once and kept in ``data/secret.key``
   (read it with ``Settings.resolved_secret_key()``).
-- ``pool_size``: pre-started session workers per node.
+- ``pool_size``: idle session workers kept started ahead per node, at least (the pool keeps more
+  while participants arrive fast; server/runtime/pool.py).
+- ``max_workers``: session worker processes per node at most (``0``, the default: no cap); an
+  arrival beyond it is asked to try again (close 1013) and its page reconnects.
+- ``worker_start``: ``forkserver`` (default: workers forked from one process that loaded their code
+  once) or ``spawn`` (each worker a fresh interpreter).
 - ``public_url``: the URL participants reach the server at ('' = derived from the request). The
   driving socket accepts browser pages from this origin (or from the request's own host) only.
 - ``forwarded_allow_ips``: comma-separated addresses of reverse proxies whose ``X-Forwarded-For`` /
@@ -51,6 +56,9 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=1, le=65535)
     secret_key: str = ""
     pool_size: int = Field(2, ge=0, description="pre-started session workers per node")
+    max_workers: int = Field(0, ge=0, description="session worker processes per node at most (0: no cap)")
+    worker_start: Literal["forkserver", "spawn"] = Field(
+        "forkserver", description="how session workers start: forked from a fork server, or spawned")
     public_url: str = ""
     forwarded_allow_ips: str = Field("", description="proxies whose X-Forwarded-* headers are believed")
     api_docs: Literal["admin", "public", "off"] = "admin"

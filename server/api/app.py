@@ -56,7 +56,8 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
         if abandoned:
             log.warning("%d participant(s) left in a trial by an earlier run were moved on (open trials "
                         "stored as aborted)", abandoned)
-        pool = WorkerPool(settings.db_url, size=settings.pool_size)
+        pool = WorkerPool(settings.db_url, size=settings.pool_size, max_workers=settings.max_workers,
+                          start_method=settings.worker_start)
         await pool.start()
         app.state.db, app.state.pool = db, pool
         app.state.sessions = SessionManager(db, pool, world=world)
@@ -98,7 +99,8 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
     def healthz(request: Request) -> dict:
         pool = request.app.state.pool
         return {"ok": True, "live_trials": len(request.app.state.sessions.live), "idle_workers": pool.idle,
-                "workers": pool.running, "workers_spawned": pool.spawned}
+                "workers": pool.running, "workers_starting": pool.starting, "workers_spawned": pool.spawned,
+                "idle_target": pool.target_idle()}
 
     @app.get("/api/ops/timing", tags=["ops"])
     def timing(request: Request, reset: bool = False) -> dict:

@@ -15,6 +15,7 @@ from server.api.schemas import KeysMsg
 from server.db import queries
 from server.runtime import flow
 from server.runtime import messages as m
+from server.runtime.pool import PoolFull
 from server.runtime.sessions import SessionManager
 
 router = APIRouter(tags=["driving"])
@@ -29,6 +30,7 @@ CLOSE_UNKNOWN = 4404
 CLOSE_NOT_DRIVING = 4409
 CLOSE_FINISHED = 4410
 CLOSE_FLOOD = 4429
+CLOSE_BUSY = 1013  # "try again later": no session worker free on this node (the page reconnects)
 
 
 class _RateLimit:
@@ -87,6 +89,8 @@ async def drive(ws: WebSocket, token: str) -> None:
     except flow.FlowError as exc:
         code = {404: CLOSE_UNKNOWN, 410: CLOSE_FINISHED}.get(exc.status, CLOSE_NOT_DRIVING)
         return await _refuse(ws, code, exc.message, exc.code)
+    except (PoolFull, TimeoutError):
+        return await _refuse(ws, CLOSE_BUSY, "the server is busy: the page tries again in a moment", "busy")
     limit = _RateLimit(MAX_MESSAGES_PER_S)
     try:
         while True:

@@ -15,7 +15,10 @@ def serve(
     port: Annotated[int | None, typer.Option(help="port to listen on [env MERGE_STUDY_PORT]")] = None,
     db: Annotated[str | None, typer.Option(help="database URL [env MERGE_STUDY_DB_URL]; "
                                                 "default: SQLite under ./data/")] = None,
-    pool_size: Annotated[int | None, typer.Option(help="session workers kept started ahead")] = None,
+    pool_size: Annotated[int | None, typer.Option(help="idle session workers kept started ahead, at least "
+                                                       "[env MERGE_STUDY_POOL_SIZE]")] = None,
+    max_workers: Annotated[int | None, typer.Option(help="session worker processes at most, 0 = no cap "
+                                                         "[env MERGE_STUDY_MAX_WORKERS]")] = None,
     world: Annotated[str, typer.Option(help="sumo (the study) or kinematic (fast, for development)")] = "sumo",
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
     forwarded_allow_ips: Annotated[str | None, typer.Option(
@@ -30,7 +33,7 @@ def serve(
     from server.settings import Settings
 
     overrides = {k: v for k, v in {"host": host, "port": port, "db_url": db, "pool_size": pool_size,
-                                     "forwarded_allow_ips": forwarded_allow_ips}.items()
+                                     "max_workers": max_workers, "forwarded_allow_ips": forwarded_allow_ips}.items()
                  if v is not None}
     try:
         settings = Settings(**overrides)

@@ -1,21 +1,33 @@
-"""A pool of session worker processes, kept a few ahead so a trial starts without waiting.
+"""A pool of session worker processes, kept ahead of the arrivals so a trial starts without waiting.
 
-Policy: at least `size` idle workers are kept started ahead. A worker whose trial ended goes back to
-the idle list (most recently used first: its world and planner are warm), so a participant's next
-trial normally reuses a worker instead of spawning one; idle workers beyond `size` are stopped once
-they have been idle for `idle_timeout_s`.
+Policy (sized to the load):
+- Idle workers kept started ahead: `target_idle()`, at least `size` and more while participants
+  arrive fast: the arrival rate of the last `window_s` times `lead_s` (how far ahead to be ready).
+  A burst of 50 arrivals in 10 s thus finds the pool growing ahead of it instead of behind it.
+- At most `max_starting` workers are starting at once (a start is CPU work on the cores the running
+  drives need), unless a participant is waiting for one, which always starts at once.
+- A worker whose trial ended goes back to the idle list (most recently used first: its world and
+  planner are warm), so a participant's next trial normally reuses a worker; idle workers beyond the
+  target are stopped once they have been idle for `idle_timeout_s`.
+- `max_workers` caps the worker processes of the node (idle and busy): beyond it an arrival waits.
 
-Workers are spawned (not forked: the server process has threads, and libsumo must start fresh in
-each process). The server process watches each worker's pipe with the event loop's reader, so
-frames are relayed as soon as they arrive, without a thread per worker.
+Workers are started by multiprocessing's fork server (`start_method="forkserver"`, the default): one
+clean process, started fresh (the server process has threads, and libsumo must start clean), imports
+the worker's code once (server/runtime/zygote.py) and forks each worker from it, so a start costs a
+fork and the code's pages are shared; `"spawn"` starts each worker as a fresh interpreter instead.
+The server process watches each worker's pipe with the event loop's reader, so frames are relayed as
+soon as they arrive, without a thread per worker.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import multiprocessing as mp
+import os
 import time
+from collections import deque
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 
@@ -23,6 +35,9 @@ from server.runtime import messages as m
 from server.runtime.worker import worker_main
 
 log = logging.getLogger("merge_study.pool")
+
+START_METHODS = ("forkserver", "spawn")
+ZYGOTE = "server.runtime.zygote"  # what the fork server imports once
 
 
 class WorkerHandle:
@@ -66,14 +81,27 @@ def _log_unexpected_exit(process: mp.process.BaseProcess) -> None:
 
 
 class WorkerPool:
-    def __init__(self, db_url: str, size: int = 2, idle_timeout_s: float = 60.0):
+    def __init__(self, db_url: str, size: int = 2, idle_timeout_s: float = 60.0, *,
+                 start_method: str | None = None, max_workers: int = 0, max_starting: int = 2,
+                 lead_s: float = 10.0, window_s: float = 30.0):
         self.db_url = db_url
         self.size = size
         self.idle_timeout_s = idle_timeout_s
+        self.max_workers = max_workers  # 0: no cap
+        self.max_starting = max(max_starting, 1)
+        self.lead_s = lead_s
+        self.window_s = window_s
         self.spawned = 0  # worker processes started over the pool's life
-        self._ctx = mp.get_context("spawn")
+        self.start_method = start_method or os.environ.get("MERGE_STUDY_WORKER_START", "forkserver")
+        if self.start_method not in START_METHODS:
+            raise ValueError(f"worker start method must be one of {', '.join(START_METHODS)}, "
+                             f"not {self.start_method!r}")
+        self._ctx = mp.get_context(self.start_method)
+        if self.start_method == "forkserver":
+            self._ctx.set_forkserver_preload([ZYGOTE])
         self._idle: list[WorkerHandle] = []
         self._all: set[WorkerHandle] = set()
+        self._arrivals: deque[float] = deque()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
         self._trimmer: asyncio.Task | None = None
@@ -81,19 +109,22 @@ class WorkerPool:
     # --- lifecycle ------------------------------------------------------------------------------
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
-        for _ in range(self.size):
-            self._idle.append(self._spawn())
+        if self.start_method == "forkserver":
+            # the fork server's start (one interpreter importing the worker's code) off the event loop
+            await asyncio.to_thread(_start_fork_server)
+        self._top_up()
         self._trimmer = asyncio.create_task(self._trim_idle(), name="pool-trim")
 
     async def _trim_idle(self) -> None:
         while not self._closing:
-            await asyncio.sleep(min(self.idle_timeout_s / 2, 10.0))
+            await asyncio.sleep(min(self.idle_timeout_s / 2, 5.0))
             now = time.monotonic()
-            # oldest idle first; keep `size` of them whatever their age
-            for handle in sorted(self._idle, key=lambda h: h.idle_since)[: max(len(self._idle) - self.size, 0)]:
-                if now - handle.idle_since >= self.idle_timeout_s:
+            target = self.target_idle()
+            # oldest idle first; keep `target` of them whatever their age
+            for handle in sorted(self._idle, key=lambda h: h.idle_since)[: max(len(self._idle) - target, 0)]:
+                if now - handle.idle_since >= self.idle_timeout_s and handle.ready.is_set():
                     self._idle.remove(handle)
-                    handle.stop_reason = (f"idle for {self.idle_timeout_s:g} s beyond the {self.size} kept "
+                    handle.stop_reason = (f"idle for {self.idle_timeout_s:g} s beyond the {target} kept "
                                           "started ahead")
                     handle.send(m.Stop())
 
@@ -116,11 +147,11 @@ class WorkerPool:
                 msg = handle.conn.recv()
                 if isinstance(msg, m.Ready):
                     handle.ready.set()
+                    self._top_up()  # the next start of a staged ramp
                 elif handle.on_message is not None:
                     handle.on_message(msg)
         except (EOFError, OSError):
             self._lost(handle)
-
     def _lost(self, handle: WorkerHandle) -> None:
         if self._loop is not None:
             try:
@@ -153,6 +184,39 @@ class WorkerPool:
                 handle.process.terminate()
             self._lost(handle)
 
+    # --- sizing -------------------------------------------------------------------------------
+    @property
+    def starting(self) -> int:
+        """Workers started but not yet ready."""
+        return sum(1 for h in self._all if not h.ready.is_set() and not h.dead)
+
+    def arrival_rate(self) -> float:
+        """Trials started per second over the last `window_s`."""
+        now = time.monotonic()
+        while self._arrivals and now - self._arrivals[0] > self.window_s:
+            self._arrivals.popleft()
+        return len(self._arrivals) / self.window_s
+
+    def target_idle(self) -> int:
+        """How many idle workers to keep started ahead now: `size`, or what the recent arrivals
+        need over the next `lead_s`, whichever is more (within `max_workers`)."""
+        target = max(self.size, math.ceil(self.arrival_rate() * self.lead_s))
+        if self.max_workers:
+            busy = len(self._all) - len(self._idle)
+            target = min(target, max(self.max_workers - busy, 0))
+        return target
+
+    def _top_up(self) -> None:
+        """Start idle workers toward the target, at most `max_starting` starting at once."""
+        if self._closing or self._loop is None:
+            return
+        want = self.target_idle() - len(self._idle)
+        room = self.max_starting - self.starting
+        if self.max_workers:
+            room = min(room, self.max_workers - len(self._all))
+        for _ in range(max(min(want, room), 0)):
+            self._idle.insert(0, self._spawn())  # behind the warm ones: acquire takes those first
+
     # --- use --------------------------------------------------------------------------------
     @property
     def idle(self) -> int:
@@ -163,17 +227,20 @@ class WorkerPool:
         return len(self._all)
 
     async def acquire(self, timeout_s: float = 60.0) -> WorkerHandle:
-        """A ready worker for one trial; the pool is topped up behind it."""
-        handle = None
-        while self._idle:
-            candidate = self._idle.pop()  # most recently released: warm
-            if candidate.alive:
-                handle = candidate
-                break
-        if handle is None:
+        """A ready worker for one trial; the pool is topped up behind it. Takes the most recently
+        released ready worker (warm), else the one starting longest, else starts one at once."""
+        self._arrivals.append(time.monotonic())
+        for h in [h for h in self._idle if not h.alive]:
+            self._idle.remove(h)
+        ready = [h for h in self._idle if h.ready.is_set()]
+        handle = ready[-1] if ready else self._idle[-1] if self._idle else None  # [-1]: warmest / oldest start
+        if handle is not None:
+            self._idle.remove(handle)
+        else:
+            if self.max_workers and len(self._all) >= self.max_workers:
+                raise PoolFull(f"all {self.max_workers} session workers of this node are busy")
             handle = self._spawn()
-        while len(self._idle) < self.size:
-            self._idle.append(self._spawn())
+        self._top_up()
         await asyncio.wait_for(handle.ready.wait(), timeout_s)
         return handle
 
@@ -187,3 +254,14 @@ class WorkerPool:
         else:
             handle.stop_reason = handle.stop_reason or "released while the pool closes or after it broke"
             handle.send(m.Stop())
+
+
+class PoolFull(RuntimeError):
+    """Every worker the node may run is busy."""
+
+
+def _start_fork_server() -> None:
+    """Start the context's fork server now (it starts on the first worker otherwise, on the event loop)."""
+    from multiprocessing import forkserver
+
+    forkserver.ensure_running()

@@ -91,16 +91,17 @@ class FaultServer:
         raise RuntimeError("server did not start:\n" + "".join(self.output))
 
     def workers(self) -> list[int]:
-        """Pids of the server's session worker processes (spawned children, not the resource tracker)."""
+        """Pids of the server's session worker processes: the fork server's children (the default
+        start method) or spawned children; not the fork server itself nor the resource tracker. The
+        fork server is remembered with them (`alive_children`): it must not outlive the server."""
         pids = []
-        for task in Path(f"/proc/{self.proc.pid}/task").iterdir():
-            for pid in (task / "children").read_text().split():
-                try:
-                    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
-                except OSError:
-                    continue
-                if b"spawn_main" in cmd:
-                    pids.append(int(pid))
+        for pid in _child_pids(self.proc.pid):
+            cmd = _cmdline(pid)
+            if b"spawn_main" in cmd:
+                pids.append(pid)
+            elif b"forkserver" in cmd:
+                self.children.add(pid)
+                pids.extend(_child_pids(pid))
         self.children.update(pids)
         return pids
 
@@ -307,3 +308,20 @@ def check_stored(server: FaultServer, expected: dict[int, int], answers: dict[in
 def answer(server: FaultServer, client: httpx.Client, token: str, index: int, q1: int = 2, q2: int = 1):
     return client.post(f"{server.base}/api/p/{token}/answers",
                        json={"trial_index": index, "q1": q1, "q2": q2, "response_time_s": 1.0})
+
+
+def _child_pids(pid: int) -> list[int]:
+    out: list[int] = []
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            out.extend(int(c) for c in (task / "children").read_text().split())
+    except OSError:
+        pass
+    return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+    except OSError:
+        return b""

@@ -13,18 +13,21 @@ from __future__ import annotations
 import importlib.util
 import json
 import multiprocessing as mp
+import os
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 
 from server.bots.virtual import HumanSpec, run_virtual_study
 from server.db import Database
 from server.db import queries as q
 from server.runtime import messages as m
+from server.runtime.pool import ZYGOTE
 from server.runtime.worker import worker_main
 from study_protocol.loader import protocol_json
 
@@ -85,7 +88,8 @@ def test_a_session_worker_runs_sumo_without_pyarrow(tmp_path, protocol):
         spec = q.schedule_of(p)[0]
         trial_id = q.start_trial(s, p, spec, planner_mode=protocol.planner.mode, world="sumo").id
     db.dispose()
-    ctx = mp.get_context("spawn")  # as server/runtime/pool.py starts its workers
+    ctx = mp.get_context("forkserver")  # as server/runtime/pool.py starts its workers: forked from a
+    ctx.set_forkserver_preload([ZYGOTE])  # fork server that loaded their code (pyarrow must not be in it)
     parent, child = ctx.Pipe(duplex=True)
     process = ctx.Process(target=worker_main, args=(child, url), daemon=True, name="merge-study-worker")
     process.start()
@@ -96,6 +100,9 @@ def test_a_session_worker_runs_sumo_without_pyarrow(tmp_path, protocol):
         parent.send(m.RunTrial(trial_id, protocol_json(protocol), spec, protocol.planner.mode, "sumo"))
         _recv(parent, m.Frame)  # the first frame comes from the SUMO world: libsumo is loaded now
         _assert_libsumo_without_pyarrow(process.pid)
+        fork_server = psutil.Process(process.pid).ppid()  # loaded libsumo once for all its workers
+        assert fork_server != os.getpid()
+        _assert_libsumo_without_pyarrow(fork_server)
         parent.send(m.Abort("test over"))
         assert _recv(parent, m.TrialEnded).outcome == "aborted"
         _assert_libsumo_without_pyarrow(process.pid)
