@@ -412,8 +412,17 @@ def _stats(lateness: list[float], planner_ms: list[float]) -> dict:
     return out
 
 
+# The tick loop and the writer thread share the GIL: a thread that wants it waits up to the switch
+# interval for the holder to let go. Python's default (5 ms) let a writer batch (SQLAlchemy building
+# and committing the ticks) hold a tick back by that much per hand-over; 1 ms keeps it small.
+SWITCH_INTERVAL_S = 0.001
+
+
 def worker_main(conn: Connection, db_url: str) -> None:
-    """Entry point of a spawned worker process."""
+    """Entry point of a worker process (forked by the pool's fork server, or spawned)."""
+    import sys
+
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s worker[%(process)d] %(levelname)s %(message)s")
     worker = SessionWorker(conn, db_url)
     try:

@@ -23,7 +23,11 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import sqlite3  # noqa: E402,F401
+
 import numpy  # noqa: E402,F401
+import numpy.ma  # noqa: E402,F401
+import numpy.random  # noqa: E402,F401
 import sqlalchemy.dialects.postgresql  # noqa: E402,F401
 import sqlalchemy.dialects.sqlite  # noqa: E402,F401
 
