@@ -67,6 +67,8 @@ async def one_session(base: str, ws_base: str, link: str, index: int, stats: dic
                         if msg["tick"] > 0:
                             stats["latency"].append((now - msg["sent_at"]) * 1000.0)
                             stats["driving"].add(index)
+                            stats.setdefault("arrivals", {}).setdefault(index, []).append(
+                                (time.monotonic(), msg["tick"]))
                         if last_tick is not None and msg["tick"] > last_tick + 1:
                             stats["gaps"].append(msg["tick"] - last_tick - 1)
                         last_tick = msg["tick"]
@@ -81,6 +83,25 @@ async def one_session(base: str, ws_base: str, link: str, index: int, stats: dic
         except (OSError, websockets.WebSocketException):
             await asyncio.sleep(1.0)
     return "gave_up"
+
+
+def late_by_phase(stats: dict, t0: float, split_s: float = 5.0, late_ms: float = 20.0) -> dict:
+    """Frames that arrived late against their own session's 5 Hz grid (the grid's origin: the
+    earliest arrival minus its tick times 0.2 s), counted in the first `split_s` seconds of the run
+    and after: a start-up burst shows as late frames early on."""
+    early = late = total_early = total_late = 0
+    for rows in stats.get("arrivals", {}).values():
+        origin = min(t - k * 0.2 for t, k in rows)
+        for t, k in rows:
+            is_late = (t - (origin + k * 0.2)) * 1000.0 > late_ms
+            if t - t0 < split_s:
+                total_early += 1
+                early += is_late
+            else:
+                total_late += 1
+                late += is_late
+    return {"late_frames_first_5s": early, "frames_first_5s": total_early,
+            "late_frames_after_5s": late, "frames_after_5s": total_late}
 
 
 def server_tree(proc: psutil.Process) -> list[psutil.Process]:
@@ -181,7 +202,7 @@ def run(n: int, world: str, pool_size: int | None, start_method: str) -> dict:
         "lateness_max_ms": timing.get("max_ms"), "missed_ticks": timing["missed"], "frame_gaps": sum(stats["gaps"]),
         "frame_latency_p50_ms": float(np.percentile(lat, 50)), "frame_latency_p99_ms": float(np.percentile(lat, 99)),
         "cpu_percent": 100.0 * (cpu1 - cpu0) / wall, "wall_s": wall,
-        "workers_spawned": health.get("workers_spawned"),
+        "workers_spawned": health.get("workers_spawned"), **late_by_phase(stats, t0),
         "idle": idle_mem, **{f"mem_{k}": v for k, v in mem.items()},
     }
 
