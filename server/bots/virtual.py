@@ -214,8 +214,10 @@ class _Worker:
                 if p.step != flow.TRIAL:
                     break
                 spec = flow.current_spec(p)
+                paper = protocol.planner.mode == "paper"
                 trial_id = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world_kind,
-                                            safety=protocol.planner.safety).id
+                                            safety=protocol.planner.safety, tiebreak_seed=spec.seed,
+                                            planner_budget_s=protocol.planner.budget_s if paper else None).id
             robot = make_robot(protocol, spec.alpha)
             result, ticks = play_trial(protocol, model, spec, world, driver, robot)
             with self.db.session() as s:

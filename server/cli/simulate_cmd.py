@@ -23,6 +23,7 @@ from server.cli.bot_cmd import (
     with_safety,
 )
 from server.cli.bot_cmd import OnOff as _OnOff
+from server.cli.db_cmd import _url
 
 
 @app.command()
@@ -41,6 +42,9 @@ def simulate(
         "--reflex", help="the driver's reflex: brake or steer away when contact is imminent (off: the model "
                          "itself)")] = _OnOff.off,
     reflex_ttc_s: ReflexTtcOpt = None, safety: SafetyOpt = None,
+    db: Annotated[str | None, typer.Option(
+        "--db", help="also store the trial in this database (a closed study of its own), for `merge-study "
+                     "replay`; the summary gives its trial_id")] = None,
 ) -> None:
     """Run one trial headless and print the condition, start state, outcome and per-agent results."""
     from server.runtime.headless import simulate_one
@@ -55,7 +59,8 @@ def simulate(
     try:
         proto = with_safety(load_protocol(protocol), safety)
         summary = simulate_one(proto, world=world, road=road, alpha=alpha, seed=seed, human=spec.model,
-                               human_params=spec.params, with_ticks=ticks)
+                               human_params=spec.params, with_ticks=ticks,
+                               db_url=None if db is None else _url(db))
     except (ProtocolError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

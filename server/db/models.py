@@ -11,6 +11,7 @@ names follow ``NAMING`` so migrations name them the same on every backend.
 - ``Trial``: one row per trial started, unique per (participant, index). The start state is the
   schedule's ``TrialSpec``; the outcome columns stay NULL until the trial ends.
 - ``Tick``: one row per simulation step (0.2 s) of a trial; robot/human state NULL once that car left.
+  With the trial's ``tiebreak_seed`` and ``planner_budget_s`` it is what ``merge-study replay`` re-runs.
 - ``Response``: the two answers after a trial (option values), at most one per trial.
 - ``Event``: connect / disconnect / resume / abort and the like, with time.
 - ``Admin``: experimenter accounts (the password hash is made by the API, never stored in clear).
@@ -177,6 +178,9 @@ class Trial(Base):
     robot_speed_mps: Mapped[float] = mapped_column(Double)
     planner_mode: Mapped[str] = mapped_column(String(32))
     safety: Mapped[str | None] = mapped_column(String(16))  # the safety layer that ran (NULL: before it existed)
+    # What else decides the robot's drive, for `merge-study replay` (NULL: stored before it was recorded):
+    tiebreak_seed: Mapped[int | None] = mapped_column(BigInteger)  # seed of the robot's tie-break generator
+    planner_budget_s: Mapped[float | None] = mapped_column(Double)  # paper mode's budget per call [s]; NULL: exact
     world: Mapped[str] = mapped_column(String(16))
     outcome: Mapped[str | None] = mapped_column(String(16))  # NULL until the trial ended
     collision: Mapped[bool | None] = mapped_column(Boolean)
@@ -230,6 +234,10 @@ class Tick(Base):
     planner_nodes: Mapped[int | None] = mapped_column(BigInteger)
     safety_override: Mapped[bool | None] = mapped_column(Boolean)  # the layer chose a non-optimal action
     safety_rejected: Mapped[str | None] = mapped_column(String(64))  # actions the layer rejected, e.g. "left+stay"
+    # False: a budgeted paper-mode call stopped at its deadline (its result depends on wall time, so a
+    # replay drives the stored action); NULL: no planner call, or stored before it was recorded
+    planner_replayable: Mapped[bool | None] = mapped_column(Boolean)
+    tiebreak_state: Mapped[str | None] = mapped_column(Text)  # tie-break generator state after such a call (JSON)
 
 
 class Response(Base):

@@ -247,8 +247,11 @@ def schedule_of(participant: Participant) -> list[TrialSpec]:
 
 # --- trials ------------------------------------------------------------------------------------
 def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planner_mode: str,
-                world: str, safety: str | None = None) -> Trial:
-    """The trial row of ``spec`` for this participant, created on the first call."""
+                world: str, safety: str | None = None, tiebreak_seed: int | None = None,
+                planner_budget_s: float | None = None) -> Trial:
+    """The trial row of ``spec`` for this participant, created on the first call. ``tiebreak_seed``
+    and ``planner_budget_s`` are what the runner gives the robot (its tie-break generator's seed,
+    paper mode's budget per call), recorded for `merge-study replay`."""
     if world not in WORLDS:
         raise ValueError(f"world {world!r} is not one of {', '.join(WORLDS)}")
     s.flush()  # the participant needs its id
@@ -263,6 +266,8 @@ def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planne
             robot_colour=spec.robot_colour, human_lane=int(spec.human_lane), robot_lane=int(spec.robot_lane),
             human_speed_mps=float(spec.human_speed_mps), robot_speed_mps=float(spec.robot_speed_mps),
             planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(),
+            tiebreak_seed=None if tiebreak_seed is None else int(tiebreak_seed),
+            planner_budget_s=None if planner_budget_s is None else float(planner_budget_s),
         ).on_conflict_do_nothing(index_elements=["participant_id", "index"])
     )
     return s.scalars(select(Trial).where(where)).one()
@@ -297,7 +302,9 @@ def tick_row(trial_id: int, tick: SimTick) -> dict:
                planner_elapsed_ms=_opt_float(planner.get("elapsed_ms")),
                planner_exact=_opt_bool(planner.get("exact")), planner_nodes=_opt_int(planner.get("nodes")),
                safety_override=_opt_bool(planner.get("safety_override")),
-               safety_rejected=planner.get("safety_rejected"))
+               safety_rejected=planner.get("safety_rejected"),
+               planner_replayable=_opt_bool(planner.get("replayable")),
+               tiebreak_state=planner.get("tiebreak_state"))
     return row
 
 

@@ -3,6 +3,8 @@ safety layer of server/planning/safety.py over its first action (the protocol's 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from server.planning import safety
@@ -18,6 +20,12 @@ class PlannerRobot(Controller):
 
     `paper` mode runs with the protocol's time budget, as the authors ran it; `exact` mode always
     finishes. Ties between optimal first actions are broken with a generator seeded by `reset`.
+
+    Each decision's record says whether it can be replayed (`replayable`): every call is a pure
+    function of the state and the tie-break generator except a budgeted paper-mode call that stopped
+    at its deadline, whose result depends on wall time. For such a call the record also holds the
+    generator's state after it (`tiebreak_state`), so `merge-study replay` drives the stored action
+    there and goes on from the same generator state (server/runtime/replay.py).
     """
 
     name = "planner"
@@ -47,12 +55,15 @@ class PlannerRobot(Controller):
             action = Action.ACCELERATE if obs.me.v < self.params.model.v_max else Action.STAY
             return Decision(action, info={"value": None, "exact": None, "elapsed_ms": 0.0, "nodes": 0,
                                           "human_action": None, "mode": "drive-on",
-                                          "safety": self.safety, **_NO_LAYER})
+                                          "safety": self.safety, **_NO_LAYER, "replayable": True,
+                                          "tiebreak_state": None})
         kwargs = dict(mode=self.mode, budget_s=self.budget_s if self.mode == "paper" else None)
         result = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng, **kwargs)
         chosen, shown, layer = result.robot_action, result, _NO_LAYER
         if self.safety != "none" and obs.other is not None:
             chosen, shown, layer = self._filter(obs, result, kwargs)
+        # a call stopped by its deadline (paper mode) found what the wall clock allowed: not replayable
+        cut = kwargs["budget_s"] is not None and (not result.exact or (shown is not result and not shown.exact))
         return Decision(chosen, info={
             "value": shown.value,
             "exact": shown.exact,
@@ -62,7 +73,16 @@ class PlannerRobot(Controller):
             "mode": self.mode,
             "safety": self.safety,
             **layer,
+            "replayable": not cut,
+            "tiebreak_state": self.tiebreak_state() if cut else None,
         })
+
+    def tiebreak_state(self) -> str:
+        """The tie-break generator's state, as JSON (`set_tiebreak_state` restores it)."""
+        return json.dumps(self._rng.bit_generator.state, sort_keys=True)
+
+    def set_tiebreak_state(self, state: str) -> None:
+        self._rng.bit_generator.state = json.loads(state)
 
     def _filter(self, obs: Observation, result: PlanResult, kwargs: dict) -> tuple:
         """The safety layer's choice (server/planning/safety.py): the action, the plan it follows and

@@ -107,14 +107,17 @@ def current_spec(p: Participant) -> TrialSpec:
     return schedule(p)[p.current_trial_index]
 
 
-def begin_trial(s: Session, p: Participant, *, planner_mode: str, world: str, safety: str | None = None) -> Trial:
-    """The row of the participant's current trial, created on its first start."""
+def begin_trial(s: Session, p: Participant, *, planner_mode: str, world: str, safety: str | None = None,
+                tiebreak_seed: int | None = None, planner_budget_s: float | None = None) -> Trial:
+    """The row of the participant's current trial, created on its first start (with what the runner
+    gives the robot: its tie-break seed and paper mode's budget, for `merge-study replay`)."""
     if p.step in FINISHED:
         raise FlowError(410, "finished", "this participant has finished the study", p.step)
     if p.step != TRIAL:
         raise FlowError(409, "wrong_step", f"not driving now: step is {p.step}", p.step)
     _touch(p)
-    return queries.start_trial(s, p, current_spec(p), planner_mode=planner_mode, world=world, safety=safety)
+    return queries.start_trial(s, p, current_spec(p), planner_mode=planner_mode, world=world, safety=safety,
+                               tiebreak_seed=tiebreak_seed, planner_budget_s=planner_budget_s)
 
 
 def end_trial(s: Session, trial_id: int, result=None, *, outcome: str | None = None,

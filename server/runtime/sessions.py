@@ -21,6 +21,7 @@ from server.db.models import Participant, Trial
 from server.runtime import flow
 from server.runtime import messages as m
 from server.runtime.pool import WorkerHandle, WorkerPool
+from server.runtime.worker import live_budget_s
 from study_protocol.loader import protocol_json
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
@@ -112,8 +113,10 @@ class SessionManager:
             if p is None:
                 raise flow.FlowError(404, "unknown_token", "unknown participant")
             protocol = flow.protocol_of(p)
+            spec = flow.current_spec(p)  # the worker seeds the robot's tie-breaking with the trial's seed
             trial = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world,
-                                     safety=protocol.planner.safety)
+                                     safety=protocol.planner.safety, tiebreak_seed=spec.seed,
+                                     planner_budget_s=live_budget_s(protocol))
             if trial.outcome is None:
                 queries.log_event(s, p, "connect", trial=trial)
                 return p.id, p.public_id, trial.id, flow.current_spec(p), protocol

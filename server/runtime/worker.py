@@ -43,6 +43,14 @@ RETRY_S = 0.5
 TICK_RESERVE_S = 0.03
 
 
+def live_budget_s(protocol) -> float | None:
+    """Paper mode's budget per planner call in the live worker (None in exact mode, which has none):
+    the protocol's, less what a tick needs besides the planner."""
+    if protocol.planner.mode != "paper":
+        return None
+    return max(min(protocol.planner.budget_s, protocol.dynamics.dt_s - TICK_RESERVE_S), 0.005)
+
+
 def robot_signal(model: TaskModel, tick: Tick, robot_goal: int) -> str | None:
     """Side of the robot's blinking indicator: toward its goal lane until it is in it."""
     if tick.robot is None or tick.robot_lane == robot_goal:
@@ -290,9 +298,8 @@ class SessionWorker:
         spec = cmd.spec
         world = self._world_for(protocol, cmd.world)
         trial = Trial(protocol, spec, world, model)
-        budget = max(min(protocol.planner.budget_s, model.dt - TICK_RESERVE_S), 0.005)
-        robot = make_robot(protocol, spec.alpha, budget_s=budget)
-        robot.reset(spec.seed)
+        robot = make_robot(protocol, spec.alpha, budget_s=live_budget_s(protocol))
+        robot.reset(spec.seed)  # = trials.tiebreak_seed (server/runtime/sessions.py records it)
         self.keys.release_all()
         self.paused = False
         first = trial.start()

@@ -1,0 +1,67 @@
+"""`merge-study replay`: re-simulate a stored trial and check it bit for bit; its SUMO FCD file.
+
+Exit status: 0 when the replay is identical, 1 when it differs (the first differing tick is
+printed), 2 for a request that cannot be served (one line ``error: ...``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from server.cli import app
+from server.cli.db_cmd import DbOption, _fail, _one_line, _shown, _url
+
+
+@app.command()
+def replay(
+    trial: Annotated[int, typer.Option("--trial", help="the trial's id (trials.csv: trial_id)")],
+    db: DbOption = None,
+    world: Annotated[str | None, typer.Option(
+        help="sumo or kinematic (default: the world the trial ran in)")] = None,
+    fcd: Annotated[Path | None, typer.Option(
+        "--fcd", help="also write the stored trial as SUMO floating car data (plays in sumo-gui)")] = None,
+) -> None:
+    """Re-run a stored trial from its protocol, seeds and recorded human actions; print `identical`
+    or the first tick that differs and by how much."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server.db import Database
+    from server.db.engine import sqlite_path
+    from server.db.models import WORLDS
+    from server.runtime.replay import ReplayError, load_stored, write_fcd
+    from server.runtime.replay import replay as run_replay
+
+    if world is not None and world not in WORLDS:
+        raise _fail(f"--world must be one of {', '.join(WORLDS)}")
+    url = _url(db)
+    path = sqlite_path(url)
+    if path is not None and not path.exists():
+        raise _fail(f"no database file at {path.resolve()}")
+    database = None
+    try:
+        database = Database(url)
+        if not database.is_current():
+            raise _fail(f"the database is at migration {database.current_revision() or '(none)'}, this code at "
+                        f"{database.head_revision()}; run `merge-study migrate` first")
+        stored = load_stored(database, trial)
+    except ReplayError as exc:
+        raise _fail(str(exc)) from None
+    except (SQLAlchemyError, OSError) as exc:
+        raise _fail(f"cannot read {_shown(url)}: {_one_line(exc)}") from None
+    finally:
+        if database is not None:
+            database.dispose()
+    if fcd is not None:
+        try:
+            write_fcd(stored, fcd)
+        except OSError as exc:
+            raise _fail(f"cannot write {fcd}: {_one_line(exc)}") from None
+    report = run_replay(stored, world)
+    typer.echo(report.text())
+    if fcd is not None:
+        typer.echo(f"wrote {fcd} (SUMO floating car data, {len(stored.ticks)} timesteps)")
+    if not report.identical:
+        raise typer.Exit(1)
