@@ -197,12 +197,13 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
             human = _action(row["human_action"]) if trial.on_road(HUMAN) else None
             robot_action = None
             if trial.on_road(ROBOT):
-                decision = robot.act(trial.observation(ROBOT))
-                robot_action = decision.action
                 if row["planner_replayable"] is False and row["tiebreak_state"]:
+                    # the call found what its deadline allowed: drive what it chose, go on from its generator
                     robot_action = _action(row["robot_action"])
                     robot.set_tiebreak_state(row["tiebreak_state"])
                     report.not_replayable.append(k)
+                else:
+                    robot_action = robot.act(trial.observation(ROBOT)).action
             report.difference = _compare(k, row, trial.step(human, robot_action))
             report.ticks_compared += 1
         if report.difference is None and not trial.done and stored.outcome != "aborted":

@@ -1,5 +1,6 @@
 """Session bots play whole sessions through a real `merge-study serve` (SUMO world, worker pool),
-three at once with different driver models; the database then holds exactly their sessions."""
+three at once with different driver models; the database then holds exactly their sessions, and
+their trials replay bit for bit (`merge-study replay`, server/runtime/replay.py)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from server.bots.virtual import HumanSpec
 from server.db import queries
 from server.db.models import Participant, Response, Tick, Trial
 from server.runtime.keys import action_from_keys
+from server.runtime.replay import load_stored, replay
 from server.sim.model import CarState, TaskModel
 from tests.integration.live_server import live_server, quick_protocol
 
@@ -111,6 +113,11 @@ def test_three_bots_complete_whole_sessions_at_once(tmp_path):
                         assert trial.response.response_time_s == pytest.approx(log.answers.response_time_s)
                 assert held_any  # the bot's keys drove the car
             assert s.scalar(select(func.count()).select_from(Tick)) > 3 * n * 2
+            last_trials = [queries.trials_of(s, p)[-1].id for p in participants]
+        # every live trial is a pure function of its record: the last trial of each bot replays bit for bit
+        for trial_id in last_trials:
+            report = replay(load_stored(db, trial_id))
+            assert report.identical and report.world == "sumo" and report.ticks_compared > 10, report.text()
         db.dispose()
 
 
@@ -147,4 +154,7 @@ def test_a_bot_reconnects_after_a_dropped_connection_and_the_trial_goes_on(tmp_p
             assert [t.tick for t in ticks] == list(range(len(ticks)))
             assert log.frames <= len(ticks)
             assert len(p.trials) == 3 and all(t.response is not None for t in p.trials)
+        # the pause and the countdown after the resume changed nothing the replay can see
+        report = replay(load_stored(db, trial.id))
+        assert report.identical and report.ticks_compared == len(ticks), report.text()
         db.dispose()

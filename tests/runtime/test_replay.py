@@ -1,0 +1,202 @@
+"""`merge-study replay`: stored trials re-run bit for bit (from `simulate` and the virtual study, on
+both worlds; live bot sessions: tests/integration/test_bots.py); a tampered tick is found at its tick;
+paper-mode calls cut by their time budget are reported, not claimed as differences; the FCD file reads
+with sumolib."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import sumolib
+from sqlalchemy import select, update
+
+from server.bots.virtual import HumanSpec, run_virtual_study
+from server.db import Database
+from server.db.models import Tick, Trial
+from server.runtime.replay import load_stored, replay
+from tests.integration.live_server import quick_protocol
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def run_cli(*args: str) -> tuple[int, str, str]:
+    """The `merge-study` command in this process (the replay loads libsumo here anyway)."""
+    from typer.testing import CliRunner
+
+    from server.cli import _register, app
+
+    _register()
+    result = CliRunner().invoke(app, list(args))
+    return result.exit_code, result.stdout, result.stderr
+
+
+def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "server", *args], capture_output=True, text=True, timeout=120,
+                          cwd=cwd)
+
+
+def small_protocol(time_cap_s: float = 10.0):
+    """The paper's protocol with one analysed trial after the practice trial, short drives."""
+    p = quick_protocol(countdown_s=1, time_cap_s=time_cap_s, practice_road_m=100.0, trials=1, alphas=[0.6])
+    conditions = p.conditions.model_copy(update={"road_lengths_m": [100.0]})
+    start = p.start.model_copy(update={"human_speed_mps": 25.0, "robot_speed_mean_mps": 25.0,
+                                       "robot_speed_sd_mps": 1.0, "robot_speed_min_mps": 22.0,
+                                       "robot_speed_max_mps": p.dynamics.v_max_mps})
+    return p.model_copy(update={"conditions": conditions, "start": start})
+
+
+def trial_ids(url: str) -> list[int]:
+    db = Database(url)
+    try:
+        with db.session() as s:
+            return list(s.scalars(select(Trial.id).where(Trial.outcome.is_not(None)).order_by(Trial.id)))
+    finally:
+        db.dispose()
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """Two `simulate --db` trials, one per world, in one database: {world: trial id}."""
+    tmp = tmp_path_factory.mktemp("replay-simulate")
+    url = f"sqlite:///{tmp / 'sim.sqlite'}"
+    ids = {}
+    for world, seed, human in (("sumo", 3, "gap"), ("kinematic", 11, "collaborative")):
+        proc = cli("simulate", "--world", world, "--road", "100", "--alpha", "0.6", "--seed", str(seed),
+                   "--human", human, "--db", url, cwd=tmp)
+        assert proc.returncode == 0, proc.stderr
+        ids[world] = json.loads(proc.stdout)["trial_id"]
+    return url, ids, tmp
+
+
+@pytest.mark.parametrize("world", ["sumo", "kinematic"])
+def test_a_simulated_trial_replays_identically(simulated, world):
+    url, ids, tmp = simulated
+    proc = cli("replay", "--db", url, "--trial", str(ids[world]), cwd=tmp)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    first, second = proc.stdout.splitlines()[:2]
+    assert first == "identical"
+    db = Database(url)
+    with db.session() as s:
+        n = len(s.scalars(select(Tick).where(Tick.trial_id == ids[world])).all())
+        trial = s.get(Trial, ids[world])
+        assert trial.world == world and trial.tiebreak_seed == trial.seed + 1 and trial.planner_budget_s is None
+    db.dispose()
+    assert second == f"trial {ids[world]}, {n} ticks compared, {world} world" and n > 20
+
+
+def test_a_tampered_tick_is_found_at_its_tick(simulated, tmp_path):
+    url, ids, _ = simulated
+    copy = tmp_path / "tampered.sqlite"
+    copy.write_bytes(Path(url.removeprefix("sqlite:///")).read_bytes())
+    turl = f"sqlite:///{copy}"
+    db = Database(turl)
+    with db.session() as s:
+        n = len(s.scalars(select(Tick).where(Tick.trial_id == ids["kinematic"])).all())
+        k = n // 2
+        s.execute(update(Tick).where(Tick.trial_id == ids["kinematic"], Tick.tick == k)
+                  .values(human_v=Tick.human_v + 1e-9))
+    db.dispose()
+    code, out, _ = run_cli("replay", "--db", turl, "--trial", str(ids["kinematic"]))
+    assert code == 1
+    assert out.startswith(f"differs at tick {k}: human_v: stored ")
+    assert "(by 1e-09)" in out.splitlines()[0] or "(by 1.0000" in out.splitlines()[0]
+    # a changed robot action (the planner's output) is found as well, in-process
+    db = Database(turl)
+    with db.session() as s:
+        s.execute(update(Tick).where(Tick.trial_id == ids["kinematic"], Tick.tick == k)
+                  .values(human_v=Tick.human_v - 1e-9))
+        row = s.scalars(select(Tick).where(Tick.trial_id == ids["kinematic"], Tick.tick == 3)).one()
+        other = "decelerate" if row.robot_action != "decelerate" else "accelerate"
+        row.robot_action = other
+    report = replay(load_stored(db, ids["kinematic"]))
+    db.dispose()
+    assert not report.identical and report.difference.tick == 3
+    assert [f for f, *_ in report.difference.fields] == ["robot_action"]
+    assert report.difference.fields[0][1] == other
+
+
+def test_bad_requests_get_one_line_errors(simulated):
+    url, ids, tmp = simulated
+    for args, text in ((("--db", url, "--trial", "999999"), "error: no trial with id 999999"),
+                       (("--db", url, "--trial", str(ids["sumo"]), "--world", "mars"), "error: --world must be one of"),
+                       (("--db", f"sqlite:///{tmp / 'nothing.sqlite'}", "--trial", "1"), "error: no database file")):
+        code, out, err = run_cli("replay", *args)
+        assert code == 2 and err.startswith(text) and len(err.splitlines()) == 1 and not out
+
+
+def test_the_fcd_file_reads_with_sumolib(simulated, tmp_path, protocol):
+    url, ids, _ = simulated
+    out = tmp_path / "trial.fcd.xml"
+    code, text, err = run_cli("replay", "--db", url, "--trial", str(ids["sumo"]), "--fcd", str(out))
+    assert code == 0 and text.startswith("identical"), text + err
+    db = Database(url)
+    with db.session() as s:
+        ticks = s.scalars(select(Tick).where(Tick.trial_id == ids["sumo"]).order_by(Tick.tick)).all()
+    db.dispose()
+    steps: dict[float, dict[str, dict]] = {}
+    for timestep, vehicle in sumolib.xml.parse_fast_nested(str(out), "timestep", ["time"], "vehicle",
+                                                            ["id", "x", "y", "angle", "type", "speed", "pos",
+                                                             "lane", "slope"]):
+        steps.setdefault(float(timestep.time), {})[vehicle.id] = vehicle
+    assert sorted(steps) == [pytest.approx(k.t) for k in ticks]
+    half, lanes, w = protocol.car.length_m / 2, protocol.road.lanes, protocol.road.lane_width_m
+    for k in ticks:
+        cars = steps[min(steps, key=lambda t: abs(t - k.t))]
+        for agent in ("human", "robot"):
+            y, x, v, lane = (getattr(k, f"{agent}_{c}") for c in ("y", "x", "v", "lane"))
+            if y is None:
+                assert agent not in cars
+                continue
+            car = cars[agent]
+            assert float(car.x) == pytest.approx(y + half, abs=1e-5)
+            assert float(car.y) == pytest.approx(x - lanes * w, abs=1e-5)
+            assert float(car.speed) == pytest.approx(v, abs=1e-5)
+            assert car.lane == f"road_{lane}" and car.type == "study_car" and float(car.angle) == 90.0
+            assert float(car.pos) == pytest.approx(y + half + protocol.road.run_in_m, abs=1e-5)
+    # and SUMO's own reader of timestep files walks it the same way
+    assert sum(1 for _ in sumolib.output.parse_fast(str(out), "timestep", ["time"])) == len(ticks)
+
+
+@pytest.mark.parametrize("world", ["kinematic", "sumo"])
+def test_the_virtual_studys_trials_replay_identically(tmp_path, world):
+    url = f"sqlite:///{tmp_path / 'virtual.sqlite'}"
+    run_virtual_study(url, small_protocol(), participants=1, human=HumanSpec("gap"), world=world, seed=4, jobs=1)
+    ids = trial_ids(url)
+    assert len(ids) == 2
+    db = Database(url)
+    try:
+        for tid in ids:
+            report = replay(load_stored(db, tid))
+            assert report.identical, report.text()
+            assert report.ticks_compared > 10 and report.world == world and not report.not_replayable
+    finally:
+        db.dispose()
+
+
+def test_paper_mode_calls_cut_by_their_budget_are_reported_not_claimed(tmp_path):
+    """A budget far below what the search needs: most calls stop at their deadline. The record says so
+    per tick, the replay drives the stored action there, and the rest is still checked bit for bit."""
+    from server.runtime.headless import simulate_one
+
+    p = small_protocol(time_cap_s=5.0)
+    p = p.model_copy(update={"planner": p.planner.model_copy(update={"mode": "paper", "budget_s": 0.0002})})
+    url = f"sqlite:///{tmp_path / 'paper.sqlite'}"
+    summary = simulate_one(p, world="kinematic", road=100.0, alpha=0.6, seed=5, human="gap", db_url=url)
+    db = Database(url)
+    try:
+        with db.session() as s:
+            rows = s.scalars(select(Tick).where(Tick.trial_id == summary["trial_id"]).order_by(Tick.tick)).all()
+            assert s.get(Trial, summary["trial_id"]).planner_budget_s == 0.0002
+        cut = [k.tick for k in rows if k.planner_replayable is False]
+        assert cut and all(k.tiebreak_state for k in rows if k.planner_replayable is False)
+        assert all(k.tiebreak_state is None for k in rows if k.planner_replayable)
+        report = replay(load_stored(db, summary["trial_id"]))
+        assert report.identical, report.text()
+        assert report.not_replayable == cut
+        assert f"{len(cut)} tick(s) not replayable" in report.text()
+    finally:
+        db.dispose()
