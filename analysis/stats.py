@@ -163,8 +163,8 @@ def mixed_model(df: pd.DataFrame, y: str, x: str = "alpha", group: str = "partic
     notes = sorted({str(w.message).splitlines()[0] for w in caught
                     if issubclass(w.category, ConvergenceWarning | RuntimeWarning | UserWarning)})
     if not np.isfinite(fit.fe_params["x_"]) or not np.isfinite(fit.bse_fe["x_"]):
-        return _not_computed("the fit gave no finite slope or standard error", MIXED_KEYS, **base,
-                             converged=bool(fit.converged), warnings=notes)
+        return _not_computed("the fit gave no finite slope or standard error", MIXED_KEYS,
+                             **{**base, "converged": bool(fit.converged), "warnings": notes})
     ci = fit.conf_int().loc["x_"]
     re_var = float(fit.cov_re.iloc[0, 0])
     return {"status": OK, "reason": "", **base, "converged": bool(fit.converged), "warnings": notes,

@@ -1,6 +1,6 @@
-"""`merge-study migrate` and `merge-study export`: the study database's commands.
+"""`merge-study migrate`, `merge-study export` and `merge-study archive`: the study database's commands.
 
-Both take ``--db URL`` (default: ``MERGE_STUDY_DB_URL``, else ``data/merge-study.sqlite`` under the
+All take ``--db URL`` (default: ``MERGE_STUDY_DB_URL``, else ``data/merge-study.sqlite`` under the
 working directory). A bad URL, an unreachable database or a failed export prints one line
 ``error: ...`` and exits with status 2.
 """
@@ -117,3 +117,41 @@ def export(
         if database is not None:
             database.dispose()
     typer.echo(f"wrote {len(files)} files to {out}: {', '.join(sorted(p.name for p in files.values()))}")
+
+
+@app.command()
+def archive(
+    out: Annotated[Path, typer.Option("--out", help="the zip file to write, e.g. study1-archive.zip")],
+    db: DbOption = None,
+    study: Annotated[int | None, typer.Option("--study", help="archive only this study id")] = None,
+    include_simulated: Annotated[bool, typer.Option(
+        "--include-simulated", help="the report analyses simulated participants too")] = False,
+) -> None:
+    """The citable study archive: export tables, codebook, datapackage.json (Frictionless),
+    dataset_description.json (Psych-DS), protocol files and hash, provenance, dependency versions, report."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server.db import Database
+    from server.db.archive import write_archive
+    from server.db.engine import sqlite_path
+    from server.db.export import ExportError
+
+    url = _url(db)
+    path = sqlite_path(url)
+    if path is not None and not path.exists():
+        raise _fail(f"no database file at {path.resolve()}")
+    if out.exists() and out.is_dir():
+        raise _fail(f"--out {out} is a folder; give the zip file to write")
+    database = None
+    try:
+        database = Database(url)
+        result = write_archive(database, out, study_id=study, include_simulated=include_simulated or None)
+    except ExportError as exc:
+        raise _fail(str(exc)) from None
+    except (SQLAlchemyError, OSError) as exc:
+        raise _fail(f"cannot archive {_shown(url)}: {_one_line(exc)}") from None
+    finally:
+        if database is not None:
+            database.dispose()
+    made = "with the report" if result.report else f"without a report ({result.report_reason})"
+    typer.echo(f"wrote {out}: {len(result.files)} files in {result.folder}/, {made}")

@@ -20,8 +20,10 @@ participant (in the order they joined), trial index and tick. Every table is rea
 the database, so the tables agree with each other even while a study is running. Participants'
 access tokens are never exported.
 
-The column lists below (`TABLES`) are the single source of both the files and the codebook: a
-row with a column the codebook does not name cannot be written.
+The column lists below (`TABLES`, with the tables' keys in `KEYS`) are the single source of the files,
+the codebook and the study archive's machine-readable descriptions (`table_schema`, `datapackage`:
+Frictionless; `psych_ds_description`: Psych-DS; server/db/archive.py): a row with a column the codebook
+does not name cannot be written.
 """
 
 from __future__ import annotations
@@ -202,6 +204,26 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("detail", "string", "", "free text about the event"),
         _c("at", "datetime", "UTC", "when it happened"),
     ),
+}
+
+@dataclass(frozen=True)
+class Keys:
+    """A table's keys: its primary key and, per column, the table whose key it refers to."""
+
+    primary: tuple[str, ...] = ()
+    foreign: tuple[tuple[str, str], ...] = ()  # (column, referenced table: its primary key of that name)
+
+
+# The tables' keys, beside `TABLES`: the codebook, datapackage.json and dataset_description.json all
+# come from these two (events have no key of their own: several can share a participant and a time).
+KEYS: dict[str, Keys] = {
+    "studies": Keys(("study_id",)),
+    "participants": Keys(("participant_id",), (("study_id", "studies"),)),
+    "trials": Keys(("trial_id",), (("study_id", "studies"), ("participant_id", "participants"))),
+    "responses": Keys(("trial_id",), (("study_id", "studies"), ("participant_id", "participants"),
+                                      ("trial_id", "trials"))),
+    "ticks": Keys(("trial_id", "tick"), (("participant_id", "participants"), ("trial_id", "trials"))),
+    "events": Keys((), (("study_id", "studies"), ("participant_id", "participants"))),
 }
 
 _KIND_TEXT = {"integer": "integer", "float": "float", "boolean": "True/False", "string": "text",
@@ -476,11 +498,108 @@ def codebook_markdown(studies: list[tuple[int, str, str, Protocol]], files: list
         if table == "ticks":
             w("One row per simulation step (0.2 s) of every trial. The same columns are in `ticks.parquet` "
               "when pyarrow is installed.\n\n")
+        keys = KEYS[table]
+        if keys.primary or keys.foreign:
+            w(f"Primary key: {', '.join(f'`{c}`' for c in keys.primary) or 'none'}."
+              + "".join(f" `{c}` refers to `{ref}.csv`." for c, ref in keys.foreign) + "\n\n")
         w("| column | type | unit | meaning |\n| --- | --- | --- | --- |\n")
         for c in cols:
             w(f"| `{c.name}` | {_KIND_TEXT[c.kind]} | {c.unit or '-'} | {c.meaning.replace('|', '/')} |\n")
         w("\n")
     return out.getvalue()
+
+
+# --- the same columns for machines: Frictionless Data Package and Psych-DS --------------------
+_TABLE_SCHEMA_TYPES = {"integer": "integer", "float": "number", "boolean": "boolean", "string": "string",
+                       "datetime": "datetime"}
+
+
+def table_schema(table: str) -> dict:
+    """The Frictionless Table Schema of one export table: every column with its type, unit and
+    meaning (the codebook's), the export's CSV conventions, the primary and foreign keys."""
+    fields = []
+    for c in TABLES[table]:
+        f: dict = {"name": c.name, "type": _TABLE_SCHEMA_TYPES[c.kind], "description": c.meaning}
+        if c.unit:
+            f["unit"] = c.unit
+        if c.kind == "boolean":
+            f.update(trueValues=["True"], falseValues=["False"])
+        fields.append(f)
+    keys = KEYS[table]
+    schema: dict = {"fields": fields, "missingValues": [""]}
+    if keys.primary:
+        schema["primaryKey"] = list(keys.primary)
+    if keys.foreign:
+        schema["foreignKeys"] = [{"fields": [col], "reference": {"resource": ref, "fields": [col]}}
+                                 for col, ref in keys.foreign]
+    return schema
+
+
+def datapackage(*, name: str, title: str, description: str, directory: str = "", created: str | None = None,
+                extra_resources: Iterable[dict] = ()) -> dict:
+    """A Frictionless `datapackage.json` describing the export's CSV tables, found under `directory`
+    (relative to the package file), each as a tabular data resource with its Table Schema."""
+    prefix = f"{directory.rstrip('/')}/" if directory else ""
+    resources = [{
+        "name": table, "path": f"{prefix}{table}.csv", "profile": "tabular-data-resource", "format": "csv",
+        "mediatype": "text/csv", "encoding": "utf-8", "description": _TABLE_TEXT[table],
+        "dialect": {"delimiter": ",", "quoteChar": '"', "header": True, "lineTerminator": "\n"},
+        "schema": table_schema(table),
+    } for table in TABLES]
+    package: dict = {"profile": "data-package", "name": name, "title": title, "description": description,
+                     "resources": [*resources, *extra_resources]}
+    if created is not None:
+        package["created"] = created
+    return package
+
+
+def variables_measured() -> list[dict]:
+    """Psych-DS `variableMeasured`: one schema.org PropertyValue per column name of the export (a
+    name in several tables once, with each table's meaning where they differ)."""
+    by_name: dict[str, list[tuple[str, Col]]] = {}
+    for table, cols in TABLES.items():
+        for c in cols:
+            by_name.setdefault(c.name, []).append((table, c))
+    out = []
+    for name, uses in by_name.items():
+        meanings = list(dict.fromkeys(c.meaning for _, c in uses))
+        if len(meanings) == 1:
+            text = f"{meanings[0]} (in {', '.join(f'{t}.csv' for t, _ in uses)})"
+        else:
+            text = "; ".join(f"{t}.csv: {c.meaning}" for t, c in uses)
+        v: dict = {"@type": "PropertyValue", "name": name, "description": text,
+                   "valueType": _TABLE_SCHEMA_TYPES[uses[0][1].kind]}
+        if uses[0][1].unit:
+            v["unitText"] = uses[0][1].unit
+        out.append(v)
+    return out
+
+
+def psych_ds_description(*, name: str, description: str, created: str | None = None, version: str | None = None,
+                         citation: str | None = None) -> dict:
+    """A Psych-DS `dataset_description.json` (schema.org Dataset) whose `variableMeasured` are the
+    export's columns, from the same definitions as the codebook and datapackage.json."""
+    d: dict = {"@context": "https://schema.org/", "@type": "Dataset", "schemaVersion": "Psych-DS 0.1.0",
+               "name": name, "description": description, "variableMeasured": variables_measured(),
+               "keywords": ["lane merging", "mixed autonomy", "collaborative planning", "driving study", "SUMO"]}
+    if created is not None:
+        d["dateCreated"] = created
+    if version is not None:
+        d["version"] = version
+    if citation is not None:
+        d["citation"] = citation
+    return d
+
+
+_TABLE_TEXT = {
+    "studies": "one row per study: its protocol's hash, seed and the code that created it",
+    "participants": "one row per participant (or bot) who joined: demographics, progress, completion",
+    "trials": "one row per trial started: condition, start state, planner, outcome, per-agent results, answers",
+    "responses": "one row per answered trial: the two questions' answers",
+    "ticks": "one row per simulation step (0.2 s) of every trial: both cars' states, actions, rewards",
+    "events": "connects, disconnects, resumes, aborts and the like, with their times",
+}
+assert set(_TABLE_TEXT) == set(TABLES) == set(KEYS)
 
 
 # --- the export --------------------------------------------------------------------------------
