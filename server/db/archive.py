@@ -72,8 +72,19 @@ def _studies(data: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def _ended_trials(data: Path) -> int:
+    """Non-practice trials of the export that ended with a result (what the analysis can use)."""
+    import csv
+
+    with (data / "trials.csv").open(encoding="utf-8", newline="") as f:
+        return sum(1 for r in csv.DictReader(f)
+                   if r["practice"] == "False" and r["outcome"] in ("completed", "collision", "timeout"))
+
+
 def _report(data: Path, out: Path, study_id: int | None, include_simulated: bool | None) -> str:
     """The analysis report into `out`; '' when made, else why not."""
+    if not _ended_trials(data):  # said without loading the analysis (pandas, statsmodels, matplotlib)
+        return "no trial has ended yet (practice and aborted trials are not analysed)"
     # Submodules, not the package: see server/cli/analysis_cmd.py
     from analysis.exclusions import apply_exclusions
     from analysis.load import ExportError as AnalysisError

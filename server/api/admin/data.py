@@ -1,4 +1,6 @@
-"""Downloads: the study's export (zip of the tidy tables and the codebook) and the analysis report.
+"""Downloads: the study's export (zip of the tidy tables and the codebook), the analysis report and
+the citable study archive (server/db/archive.py: the export with datapackage.json, Psych-DS, protocol
+files, provenance, dependency versions and the report).
 
 Both are made on request in a temporary folder, which is deleted once the response has been sent.
 The report reads the export, as `merge-study report` does: storage and analysis meet only there.
@@ -113,6 +115,32 @@ def report(study_id: DbId, admin: CurrentAdmin, request: Request,
                 "Content-Disposition": f'inline; filename="study{study_id}-report.html"'})
         name = f"study{study_id}-report"
         target = _zip(tmp / "report", tmp / f"{name}.zip", name)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return FileResponse(target, media_type="application/zip", filename=target.name,
+                        headers={"Cache-Control": "no-store"},
+                        background=BackgroundTask(shutil.rmtree, tmp, ignore_errors=True))
+
+
+@router.get("/studies/{study_id}/archive.zip", response_class=FileResponse, responses=_DOWNLOAD_ERRORS)
+def archive_zip(study_id: DbId, admin: CurrentAdmin, request: Request,
+                include_simulated: bool | None = Query(None, description="the report analyses simulated "
+                                                       "participants too (default: the protocol's exclusions)")):
+    """``study<ID>-archive.zip``, the study archive of `merge-study archive`: the export tables and
+    codebook, a Frictionless ``datapackage.json`` and a Psych-DS ``dataset_description.json``, the
+    protocol files and hash, provenance and dependency versions, and the report when the data allows it."""
+    from server.db.archive import write_archive
+
+    with request.app.state.db.session() as s:
+        get_study(s, study_id)
+    tmp = _temp_dir()
+    try:
+        target = write_archive(request.app.state.db, tmp / f"study{study_id}-archive.zip", study_id=study_id,
+                               include_simulated=include_simulated).path
+    except ExportError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise fail(503, "export_failed", f"the archive could not be made: {exc}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -1,4 +1,4 @@
-// Downloads: the export (zip of the tidy tables and the codebook) and the analysis report.
+// Downloads: the export (zip of the tidy tables and the codebook), the analysis report and the study archive.
 
 import { download } from "../api.js";
 import { errorBox, fill, h } from "../dom.js";
@@ -54,6 +54,19 @@ export function render(root, [id]) {
           button("Download report (HTML)", "download-report", () => reportQuery("html"), `study${id}-report.html`, "Analysing…"),
           button("Report folder (zip)", "download-report-zip", () => reportQuery("zip"), `study${id}-report.zip`, "Analysing…")),
         h("label", { class: "check" }, simulated, "analyse simulated participants too"),
+      ),
+      h(
+        "section",
+        { class: "panel" },
+        h("h2", {}, "Study archive"),
+        h("p", {}, "One zip for reviewers and repositories, readable without this tool: the export and codebook, "
+          + "datapackage.json (Frictionless) and dataset_description.json (Psych-DS), the protocol files with "
+          + "their hash, the code version and every package version, and the report (merge-study archive)."),
+        h("div", { class: "controls" },
+          button("Download archive (zip)", "download-archive",
+            () => `/api/admin/studies/${id}/archive.zip${simulated.checked ? "?include_simulated=true" : ""}`,
+            `study${id}-archive.zip`, "Archiving…")),
+        h("p", { class: "muted small" }, "The report in it follows the checkbox above."),
       ),
     ),
   );
