@@ -320,6 +320,28 @@ def test_export_and_report_of_a_study_without_trials_are_clear(logged_in):
     assert app.client.get(f"/api/admin/studies/{st['id']}/report?format=pdf").status_code == 422
 
 
+def test_the_study_archive_needs_a_login_and_is_a_valid_package(logged_in, tmp_path):
+    import frictionless
+    from fastapi.testclient import TestClient
+
+    app, csrf = logged_in
+    st = _create(app.client, csrf, shipped="paper").json()
+    path = f"/api/admin/studies/{st['id']}/archive.zip"
+    with TestClient(app.app) as stranger:
+        r = stranger.get(path)
+        assert r.status_code == 401 and r.json()["detail"]["code"] == "not_logged_in"
+    assert app.client.get("/api/admin/studies/999/archive.zip").status_code == 404
+    r = app.client.get(path)
+    assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+    assert f'study{st["id"]}-archive.zip' in r.headers["content-disposition"]
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        z.extractall(tmp_path)
+    root = tmp_path / f"merge-study-archive-study{st['id']}"
+    assert frictionless.validate(str(root / "datapackage.json")).valid
+    assert (root / "report" / "NOT_MADE.md").is_file()  # no trial yet: the archive says so instead
+    assert (root / "protocol" / f"study{st['id']}" / "protocol.sha256").read_text().split()[0] == st["protocol_hash"]
+
+
 def test_export_and_report_of_a_study_with_trials(pilot):
     app, csrf, st, tokens, aborted_id = pilot
     tables = _zip_tables(app.client.get(f"/api/admin/studies/{st['id']}/export.zip").content)

@@ -180,5 +180,16 @@ def test_an_experimenter_runs_a_study_from_the_browser(tmp_path, browser):
         ticks = _csv(z.read(files["ticks.csv"]))
         assert len(ticks) == sum(int(t["n_ticks"]) for t in trials) > 0
         assert "trials.csv" in z.read(files["codebook.md"]).decode()
+
+        # the study archive: the same tables with their Frictionless and Psych-DS descriptions
+        with page.expect_download() as got:
+            page.click("#download-archive")
+        assert got.value.suggested_filename == f"study{study_id}-archive.zip"
+        z = zipfile.ZipFile(got.value.path())
+        top = f"merge-study-archive-study{study_id}/"
+        assert {top + n for n in ("datapackage.json", "dataset_description.json", "provenance.json",
+                                  "data/trials.csv", "data/codebook.md")} <= set(z.namelist())
+        assert _csv(z.read(top + "data/trials.csv")) == trials
+        assert page.inner_text("#data-message").startswith(f"Downloaded study{study_id}-archive.zip")
         assert not errors, errors
         db.dispose()
