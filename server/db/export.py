@@ -133,6 +133,10 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("safety", "string", "", "the safety layer over the robot's planner: viable, one-step, or none (the "
            "planner as published); empty for trials stored before the layer existed"),
         _c("world", "string", "", "the simulator the trial ran in: sumo or kinematic"),
+        _c("tiebreak_seed", "integer", "", "seed of the robot planner's tie-break generator in this trial "
+           "(merge-study replay; empty: stored before it was recorded)"),
+        _c("planner_budget_s", "float", "s", "paper mode's time budget per planner call as it ran (empty: exact "
+           "mode, which has none)"),
         _c("outcome", "string", "", "completed (both cars left the road), collision, timeout (time cap reached) "
            "or aborted (the participant left or the server stopped); empty: never ended"),
         _c("collision", "boolean", "", "the cars' footprints overlapped (the trial then ended; a failure for both "
@@ -196,6 +200,9 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "action in that step (empty: no layer ran)"),
         _c("safety_rejected", "string", "", "robot actions the safety layer rejected in that step, joined by + "
            "(empty: none, or no layer ran)"),
+        _c("planner_replayable", "boolean", "", "False: that step's paper-mode planner call stopped at its time "
+           "budget, so its result depends on wall time and a replay drives the stored action (empty: no planner "
+           "call, or stored before it was recorded)"),
     ),
     "events": (
         _STUDY, _PID,
@@ -398,7 +405,8 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
             "human_start_lane": r.human_lane, "robot_start_lane": r.robot_lane,
             "human_goal_lane": r.robot_lane, "robot_goal_lane": r.human_lane,
             "human_start_speed_mps": r.human_speed_mps, "robot_start_speed_mps": r.robot_speed_mps,
-            "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world, "outcome": r.outcome,
+            "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world,
+            "tiebreak_seed": r.tiebreak_seed, "planner_budget_s": r.planner_budget_s, "outcome": r.outcome,
             "collision": r.collision, "collision_cause": r.collision_cause,
             "human_success": r.human_success, "robot_success": r.robot_success,
             "human_merge_time_s": r.human_merge_time_s, "robot_merge_time_s": r.robot_merge_time_s,
@@ -435,7 +443,7 @@ def _tick_rows(conn: Connection, where) -> Iterable[dict]:
             "collision": r.collision, "world_collision": r.world_collision, "planner_value": r.planner_value,
             "planner_elapsed_ms": r.planner_elapsed_ms, "planner_exact": r.planner_exact,
             "planner_nodes": r.planner_nodes, "safety_override": r.safety_override,
-            "safety_rejected": r.safety_rejected,
+            "safety_rejected": r.safety_rejected, "planner_replayable": r.planner_replayable,
         }
 
 

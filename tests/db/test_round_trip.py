@@ -178,6 +178,7 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                 "planner_elapsed_ms": planner.get("elapsed_ms"), "planner_exact": planner.get("exact"),
                 "planner_nodes": planner.get("nodes"), "safety_override": planner.get("safety_override"),
                 "safety_rejected": planner.get("safety_rejected") or None,
+                "planner_replayable": planner.get("replayable"),
             })
     assert len(ticks) == len(expected) > 19 * 10
     for got, want in zip(ticks, expected, strict=True):
