@@ -1,7 +1,7 @@
 """`merge-study replay`: stored trials re-run bit for bit (from `simulate` and the virtual study, on
 both worlds; live bot sessions: tests/integration/test_bots.py); a tampered tick is found at its tick;
-paper-mode calls cut by their time budget are reported, not claimed as differences; the FCD file reads
-with sumolib."""
+the FCD file reads with sumolib. (Paper-mode calls cut by their budget, and both storage backends:
+tests/db/test_replay_storage.py.)"""
 
 from __future__ import annotations
 
@@ -173,30 +173,5 @@ def test_the_virtual_studys_trials_replay_identically(tmp_path, world):
             report = replay(load_stored(db, tid))
             assert report.identical, report.text()
             assert report.ticks_compared > 10 and report.world == world and not report.not_replayable
-    finally:
-        db.dispose()
-
-
-def test_paper_mode_calls_cut_by_their_budget_are_reported_not_claimed(tmp_path):
-    """A budget far below what the search needs: most calls stop at their deadline. The record says so
-    per tick, the replay drives the stored action there, and the rest is still checked bit for bit."""
-    from server.runtime.headless import simulate_one
-
-    p = small_protocol(time_cap_s=5.0)
-    p = p.model_copy(update={"planner": p.planner.model_copy(update={"mode": "paper", "budget_s": 0.0002})})
-    url = f"sqlite:///{tmp_path / 'paper.sqlite'}"
-    summary = simulate_one(p, world="kinematic", road=100.0, alpha=0.6, seed=5, human="gap", db_url=url)
-    db = Database(url)
-    try:
-        with db.session() as s:
-            rows = s.scalars(select(Tick).where(Tick.trial_id == summary["trial_id"]).order_by(Tick.tick)).all()
-            assert s.get(Trial, summary["trial_id"]).planner_budget_s == 0.0002
-        cut = [k.tick for k in rows if k.planner_replayable is False]
-        assert cut and all(k.tiebreak_state for k in rows if k.planner_replayable is False)
-        assert all(k.tiebreak_state is None for k in rows if k.planner_replayable)
-        report = replay(load_stored(db, summary["trial_id"]))
-        assert report.identical, report.text()
-        assert report.not_replayable == cut
-        assert f"{len(cut)} tick(s) not replayable" in report.text()
     finally:
         db.dispose()

@@ -137,6 +137,7 @@ def test_out_of_range_integers_are_422_not_500(server, value):
             ("GET", f"/api/admin/trials/{value}", None),
             ("GET", f"/api/admin/studies/{value}/export.zip", None),
             ("GET", f"/api/admin/studies/{value}/report", None),
+            ("GET", f"/api/admin/studies/{value}/archive.zip", None),
             ("POST", "/api/admin/studies", {"shipped": "paper", "seed": value}),
             ("POST", "/api/admin/studies/1/links", {"count": value}),
         ]
