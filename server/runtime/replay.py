@@ -175,8 +175,14 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
         return report
     protocol = stored.protocol
     model = TaskModel.from_protocol(protocol)
-    robot = PlannerRobot(protocol, stored.spec.alpha, mode=stored.planner_mode, budget_s=stored.planner_budget_s,
+    # No deadline in the replay: a paper-mode call that finished within its budget is the same search as
+    # one without a deadline, so the replay does not depend on this machine's speed; the calls that did
+    # stop at their deadline are driven from the record below.
+    robot = PlannerRobot(protocol, stored.spec.alpha, mode=stored.planner_mode, budget_s=math.inf,
                          safety_mode=stored.safety)
+    if stored.planner_mode == "paper" and all(r["planner_replayable"] is None for r in stored.ticks[1:]):
+        report.notes.append("note: a paper-mode trial stored before calls cut by their budget were recorded: "
+                            "a difference may be the time budget's, not the record's")
     robot.reset(stored.tiebreak_seed)
     with make_world(kind, model, protocol) as w:
         trial = SimTrial(protocol, stored.spec, w, model)
@@ -187,6 +193,7 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
             return report
         report.difference = _compare(0, rows[0], trial.start())
         report.ticks_compared = 1
+        lost_state = False
         for row in rows[1:]:
             if report.difference is not None:
                 return report
@@ -197,10 +204,14 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
             human = _action(row["human_action"]) if trial.on_road(HUMAN) else None
             robot_action = None
             if trial.on_road(ROBOT):
-                if row["planner_replayable"] is False and row["tiebreak_state"]:
+                if row["planner_replayable"] is False:
                     # the call found what its deadline allowed: drive what it chose, go on from its generator
                     robot_action = _action(row["robot_action"])
-                    robot.set_tiebreak_state(row["tiebreak_state"])
+                    if row["tiebreak_state"]:
+                        robot.set_tiebreak_state(row["tiebreak_state"])
+                    elif not lost_state:
+                        lost_state = True
+                        report.notes.append(f"note: tick {k} has no stored tie-break state; later ties may differ")
                     report.not_replayable.append(k)
                 else:
                     robot_action = robot.act(trial.observation(ROBOT)).action
