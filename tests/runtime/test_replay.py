@@ -64,20 +64,27 @@ def simulated(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("replay-simulate")
     url = f"sqlite:///{tmp / 'sim.sqlite'}"
     ids = {}
-    for world, seed, human in (("sumo", 3, "gap"), ("kinematic", 11, "collaborative")):
-        proc = cli("simulate", "--world", world, "--road", "100", "--alpha", "0.6", "--seed", str(seed),
-                   "--human", human, "--db", url, cwd=tmp)
-        assert proc.returncode == 0, proc.stderr
-        ids[world] = json.loads(proc.stdout)["trial_id"]
+    proc = cli("simulate", "--world", "sumo", "--road", "100", "--alpha", "0.6", "--seed", "3", "--human", "gap",
+               "--db", url, cwd=tmp)  # the command itself, in a process of its own
+    assert proc.returncode == 0, proc.stderr
+    ids["sumo"] = json.loads(proc.stdout)["trial_id"]
+    code, out, err = run_cli("simulate", "--world", "kinematic", "--road", "100", "--alpha", "0.6", "--seed", "11",
+                             "--human", "collaborative", "--db", url)
+    assert code == 0, err
+    ids["kinematic"] = json.loads(out)["trial_id"]
     return url, ids, tmp
 
 
 @pytest.mark.parametrize("world", ["sumo", "kinematic"])
 def test_a_simulated_trial_replays_identically(simulated, world):
     url, ids, tmp = simulated
-    proc = cli("replay", "--db", url, "--trial", str(ids[world]), cwd=tmp)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    first, second = proc.stdout.splitlines()[:2]
+    if world == "sumo":  # the command in a process of its own, as an experimenter runs it
+        proc = cli("replay", "--db", url, "--trial", str(ids[world]), cwd=tmp)
+        code, out, err = proc.returncode, proc.stdout, proc.stderr
+    else:
+        code, out, err = run_cli("replay", "--db", url, "--trial", str(ids[world]))
+    assert code == 0, out + err
+    first, second = out.splitlines()[:2]
     assert first == "identical"
     db = Database(url)
     with db.session() as s:
