@@ -70,7 +70,7 @@ class Difference:
         parts = []
         for name, stored, replayed in self.fields:
             by = ""
-            if isinstance(stored, float) and isinstance(replayed, float) and not isinstance(stored, bool):
+            if isinstance(stored, float) and isinstance(replayed, float):
                 by = f" (by {abs(replayed - stored):.6g})"
             parts.append(f"{name}: stored {stored!r}, replayed {replayed!r}{by}")
         return f"differs at tick {self.tick}: " + "; ".join(parts)

@@ -182,3 +182,15 @@ def test_the_virtual_studys_trials_replay_identically(tmp_path, world):
             assert report.ticks_compared > 10 and report.world == world and not report.not_replayable
     finally:
         db.dispose()
+
+
+def test_the_replay_process_loads_libsumo_and_never_pyarrow(simulated):
+    """The replay runs SUMO in the command's own process, so it must not import pandas or pyarrow
+    (libsumo bundles a libarrow of its own: docs/architecture.md)."""
+    url, ids, tmp = simulated
+    code = ("import sys\nfrom typer.testing import CliRunner\nfrom server.cli import _register, app\n_register()\n"
+            f"r = CliRunner().invoke(app, ['replay', '--db', {url!r}, '--trial', '{ids['sumo']}', '--fcd', 'f.xml'])\n"
+            "print(r.exit_code, r.stdout.splitlines()[0], 'libsumo' in sys.modules, 'pandas' in sys.modules, "
+            "'pyarrow' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp)
+    assert proc.stdout.split() == ["0", "identical", "True", "False", "False"], proc.stdout + proc.stderr
