@@ -13,7 +13,9 @@ Reproducible: the study seed is `--seed`, every participant's public id (the key
 derived from the seed, the human model with its parameters, the world and the participant's number,
 and every trial seeds the robot (as the server does) and the driver and response model from the
 trial's seed. So the same seed gives the same trials, whatever the number of jobs. (The planner's
-`paper` mode has a time budget and is not reproducible; the protocol's default `exact` mode is.)
+`paper` mode has a time budget and is not reproducible; the protocol's default `exact` mode is. Each
+trial records its tie-break seed and budget, so `merge-study replay` checks it either way:
+server/runtime/replay.py.)
 """
 
 from __future__ import annotations
