@@ -33,7 +33,7 @@ from sqlalchemy import func, select
 
 from server.bots.drivers import DRIVERS, HumanDriver, make_driver
 from server.bots.keys import keys_for
-from server.bots.response import ResponseModel, TrackPoint, demographics
+from server.bots.response import Answers, ResponseModel, TrackPoint, demographics
 from server.db import Database, queries
 from server.db.models import Participant
 from server.runtime import flow
@@ -155,7 +155,131 @@ def prepare(db: Database, protocol: Protocol | None, *, participants: int, human
         return study.id, ids
 
 
-# --- the worker processes ----------------------------------------------------------------------
+# --- one participant, in parts the local workers and the Ray tasks share -------------------------
+
+def person_of(public_id: str) -> dict:
+    """The demographics answers of the virtual participant with this public id."""
+    rng = np.random.default_rng(sub_seed(int(public_id[:15], 16), DEMOGRAPHICS_STREAM))
+    return demographics(rng, [g for g, _ in flow.GENDERS], flow.AGE_MIN, flow.AGE_MAX)
+
+
+@dataclass
+class TrialRecord:
+    """One simulated trial: everything stored for it (the trial's row, its ticks, its answers)."""
+
+    index: int
+    result: TrialResult
+    ticks: list[Tick]
+    answers: Answers
+
+
+def simulate_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world: World, driver: Controller,
+                   response: ResponseModel) -> TrialRecord:
+    """Drive one trial and answer its questions; touches no database."""
+    from server.planning import make_robot
+
+    result, ticks = play_trial(protocol, model, spec, world, driver, make_robot(protocol, spec.alpha))
+    answers = response.answer(model, protocol.questionnaire, track_of(ticks), spec.human_goal, spec.robot_goal,
+                              result.collision, np.random.default_rng(sub_seed(spec.seed, RESPONSE_STREAM)))
+    return TrialRecord(spec.index, result, ticks, answers)
+
+
+def store_start(db: Database, participant_id: int, person: dict) -> None:
+    """Consent, demographics and instructions, each in its own transaction as the server's routes do
+    (a step already taken is skipped: a participant added to an existing study goes on)."""
+    with db.session() as s:
+        p = s.get(Participant, participant_id)
+        if p.step == flow.CONSENT:
+            flow.consent(s, p, True)
+    with db.session() as s:
+        p = s.get(Participant, participant_id)
+        if p.step == flow.DEMOGRAPHICS:
+            flow.demographics(s, p, **person)
+    with db.session() as s:
+        p = s.get(Participant, participant_id)
+        if p.step == flow.INSTRUCTIONS:
+            flow.instructions_read(s, p)
+
+
+def begin_next(db: Database, participant_id: int, protocol: Protocol, world_kind: str) -> tuple[TrialSpec, int] | None:
+    """The participant's next trial and the id of its row, begun; None when the participant drives no more."""
+    with db.session() as s:
+        p = s.get(Participant, participant_id)
+        if p.step != flow.TRIAL:
+            return None
+        spec = flow.current_spec(p)
+        trial_id = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=world_kind,
+                                    safety=protocol.planner.safety).id
+    return spec, trial_id
+
+
+def store_trial(db: Database, participant_id: int, trial_id: int, record: TrialRecord) -> None:
+    """A begun trial's ticks, end and answers, as the session worker and the answer route store them."""
+    with db.session() as s:
+        queries.add_ticks(s, trial_id, record.ticks)
+        queries.finish_trial(s, trial_id, record.result)
+    with db.session() as s:
+        flow.trial_over(s, s.get(Participant, participant_id), record.index, record.result.outcome)
+    with db.session() as s:
+        a = record.answers
+        flow.answer(s, s.get(Participant, participant_id), trial_index=record.index, q1=a.q1, q2=a.q2,
+                    response_time_s=a.response_time_s)
+
+
+@dataclass
+class Shard:
+    """A participant simulated away from the database (a Ray task): its answers and trials, in order,
+    for the main process to store through the same flow (`store_shard`)."""
+
+    participant_id: int
+    public_id: str
+    person: dict
+    trials: list[TrialRecord]
+    cpu_s: float  # CPU time of the simulation [s]
+
+
+def simulate_participant(protocol: Protocol, participant_id: int, public_id: str, specs: list[TrialSpec],
+                         world_kind: str, human: HumanSpec, response: ResponseModel,
+                         report: Callable[[], None] | None = None) -> Shard:
+    """Every trial of `specs` for one participant, in a world of its own, without a database.
+
+    The same parts as a local worker's, in the same order, so the stored rows are the same. A
+    participant the protocol's eligibility screens out (as `flow.demographics` will) drives nothing."""
+    cpu_start = time.process_time()
+    model = TaskModel.from_protocol(protocol)
+    person = person_of(public_id)
+    records: list[TrialRecord] = []
+    if protocol.eligibility.unmet(age=person["age"], driving_licence=person["driving_licence"]) is None:
+        world = make_world(world_kind, model, protocol)
+        try:
+            driver = human.make(protocol)
+            for spec in specs:
+                records.append(simulate_trial(protocol, model, spec, world, driver, response))
+                if report is not None:
+                    report()
+        finally:
+            world.close()
+    return Shard(participant_id, public_id, person, records, time.process_time() - cpu_start)
+
+
+def store_shard(db: Database, shard: Shard, protocol: Protocol, world_kind: str) -> Counter:
+    """Store a simulated participant through the flow, trial by trial; the outcomes stored."""
+    store_start(db, shard.participant_id, shard.person)
+    outcomes: Counter = Counter()
+    for record in shard.trials:
+        begun = begin_next(db, shard.participant_id, protocol, world_kind)
+        if begun is None:
+            break
+        spec, trial_id = begun
+        if spec.index != record.index:
+            raise VirtualStudyError(f"participant {shard.participant_id} is at trial {spec.index}, "
+                                    f"but its shard holds trial {record.index}")
+        store_trial(db, shard.participant_id, trial_id, record)
+        outcomes[record.result.outcome] += 1
+    return outcomes
+
+
+# --- the local worker processes --------------------------------------------------------------------
 
 class _Worker:
     """The state of one worker process: its database, its world, the model of its human."""
@@ -183,8 +307,7 @@ class _Worker:
             self.progress.put(msg)
 
     def run_participant(self, participant_id: int) -> dict:
-        from server.planning import make_robot
-
+        """Walk one participant through the flow, storing each step as it is taken."""
         cpu_start = time.process_time()
         with self.db.session() as s:
             p = s.get(Participant, participant_id)
@@ -193,43 +316,13 @@ class _Worker:
         model = TaskModel.from_protocol(protocol)
         world = self.world_for(protocol)
         driver = self.human.make(protocol)
-        person_rng = np.random.default_rng(sub_seed(int(public_id[:15], 16), DEMOGRAPHICS_STREAM))
-        with self.db.session() as s:
-            p = s.get(Participant, participant_id)
-            if p.step == flow.CONSENT:
-                flow.consent(s, p, True)
-        with self.db.session() as s:
-            p = s.get(Participant, participant_id)
-            if p.step == flow.DEMOGRAPHICS:
-                flow.demographics(s, p, **demographics(person_rng, [g for g, _ in flow.GENDERS],
-                                                       flow.AGE_MIN, flow.AGE_MAX))
-        with self.db.session() as s:
-            p = s.get(Participant, participant_id)
-            if p.step == flow.INSTRUCTIONS:
-                flow.instructions_read(s, p)
+        store_start(self.db, participant_id, person_of(public_id))
         outcomes: Counter = Counter()
-        while True:
-            with self.db.session() as s:
-                p = s.get(Participant, participant_id)
-                if p.step != flow.TRIAL:
-                    break
-                spec = flow.current_spec(p)
-                trial_id = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world_kind,
-                                            safety=protocol.planner.safety).id
-            robot = make_robot(protocol, spec.alpha)
-            result, ticks = play_trial(protocol, model, spec, world, driver, robot)
-            with self.db.session() as s:
-                queries.add_ticks(s, trial_id, ticks)
-                queries.finish_trial(s, trial_id, result)
-            with self.db.session() as s:
-                flow.trial_over(s, s.get(Participant, participant_id), spec.index, result.outcome)
-            answers = self.response.answer(model, protocol.questionnaire, track_of(ticks), spec.human_goal,
-                                           spec.robot_goal, result.collision,
-                                           np.random.default_rng(sub_seed(spec.seed, RESPONSE_STREAM)))
-            with self.db.session() as s:
-                flow.answer(s, s.get(Participant, participant_id), trial_index=spec.index, q1=answers.q1,
-                            q2=answers.q2, response_time_s=answers.response_time_s)
-            outcomes[result.outcome] += 1
+        while (begun := begin_next(self.db, participant_id, protocol, self.world_kind)) is not None:
+            spec, trial_id = begun
+            record = simulate_trial(protocol, model, spec, world, driver, self.response)
+            store_trial(self.db, participant_id, trial_id, record)
+            outcomes[record.result.outcome] += 1
             self._report("trial", participant_id)
         return {"participant_id": participant_id, "public_id": public_id, "outcomes": dict(outcomes),
                 "cpu_s": time.process_time() - cpu_start}
@@ -258,6 +351,8 @@ class VirtualStudyResult:
     jobs: int
     cpu_seconds: float = 0.0  # CPU time of the workers running participants [s]
     human_params: dict = field(default_factory=dict)  # every parameter of the driver model, defaults too
+    engine: str = "local"
+    store_seconds: float = 0.0  # ray: the main process's time storing the shards [s]
 
     @property
     def trials_per_s(self) -> float:
@@ -266,36 +361,84 @@ class VirtualStudyResult:
     def as_dict(self) -> dict:
         return {"study_id": self.study_id, "participants": len(self.participant_ids), "trials": self.trials,
                 "outcomes": self.outcomes, "seconds": round(self.seconds, 3), "jobs": self.jobs,
-                "trials_per_s": round(self.trials_per_s, 3), "cpu_seconds": round(self.cpu_seconds, 3)}
+                "trials_per_s": round(self.trials_per_s, 3), "cpu_seconds": round(self.cpu_seconds, 3),
+                "engine": self.engine, "store_seconds": round(self.store_seconds, 3)}
+
+
+ENGINES = ("local", "ray")
+RAY_MISSING = "--engine ray needs Ray, an optional extra that is not installed: pip install -e .[ray]"
+
+
+def ray_engine():
+    """The Ray engine's module (server/bots/virtual_ray.py), or a VirtualStudyError saying how to install Ray."""
+    try:
+        from server.bots import virtual_ray
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] == "ray":
+            raise VirtualStudyError(RAY_MISSING) from None
+        raise
+    return virtual_ray
 
 
 def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: int, human: HumanSpec,
                       world: str = "sumo", seed: int = 0, jobs: int | None = None, study_id: int | None = None,
                       response: ResponseModel | None = None,
-                      on_progress: Callable[[int, int], None] | None = None) -> VirtualStudyResult:
+                      on_progress: Callable[[int, int], None] | None = None,
+                      engine: str = "local", address: str | None = None) -> VirtualStudyResult:
     """Run the virtual study into the database at `db_url` (migrated first).
 
+    `engine`: `local` (spawned worker processes writing to the database) or `ray` (Ray tasks
+    returning shards that this process stores; server/bots/virtual_ray.py), on a local Ray with
+    `jobs` CPUs, the cluster at `address`, or the Ray this process is already connected to.
     `on_progress(done, total)` is called in this process after every trial (total counts trials).
     """
+    if engine not in ENGINES:
+        raise VirtualStudyError(f"--engine must be one of {', '.join(ENGINES)}")
+    if address is not None and engine != "ray":
+        raise VirtualStudyError("--address is the address of a Ray cluster: it needs --engine ray")
     jobs = max(1, min(int(jobs or os.cpu_count() or 1), participants))
     human_params = human.make(protocol or _study_protocol(db_url, study_id)).params()  # refuses bad ones early
-    db = Database(db_url)
+    # Ray is reached before the database is touched: a Ray that cannot be had leaves no participant behind
+    ray_run = ray_engine().RayRun(address, jobs) if engine == "ray" else None
     try:
-        db.upgrade()
-        sid, ids = prepare(db, protocol, participants=participants, human=human, world=world, seed=seed,
-                           study_id=study_id)
-        with db.session() as s:
-            per_participant = len(flow.schedule(s.get(Participant, ids[0])))
+        db = Database(db_url)
+        try:
+            db.upgrade()
+            sid, ids = prepare(db, protocol, participants=participants, human=human, world=world, seed=seed,
+                               study_id=study_id)
+            with db.session() as s:
+                per_participant = len(flow.schedule(s.get(Participant, ids[0])))
+        finally:
+            db.dispose()
+        total = per_participant * len(ids)
+        start = time.perf_counter()
+        store_seconds = 0.0
+        if ray_run is None:
+            summaries = _run_local(db_url, ids, jobs, world, human, response or ResponseModel(), total, on_progress)
+        else:
+            summaries, store_seconds = ray_run.run(db_url, ids, world, human, response or ResponseModel(), total,
+                                                   on_progress)
+            jobs = max(1, min(ray_run.cpus, len(ids)))
+        seconds = time.perf_counter() - start
     finally:
-        db.dispose()
-    total = per_participant * len(ids)
+        if ray_run is not None:
+            ray_run.close()
+    outcomes: Counter = Counter()
+    for summary in summaries:
+        outcomes.update(summary["outcomes"])
+    return VirtualStudyResult(study_id=sid, participant_ids=ids, trials=sum(outcomes.values()),
+                              outcomes=dict(outcomes), seconds=seconds, jobs=jobs,
+                              cpu_seconds=sum(x["cpu_s"] for x in summaries), human_params=human_params,
+                              engine=engine, store_seconds=store_seconds)
+
+
+def _run_local(db_url: str, ids: list[int], jobs: int, world: str, human: HumanSpec, response: ResponseModel,
+               total: int, on_progress: Callable[[int, int], None] | None) -> list[dict]:
+    """The participants in `jobs` spawned worker processes, each writing to the database itself."""
     ctx = mp.get_context("spawn")
     progress = ctx.Queue()
     done = 0
-    start = time.perf_counter()
-    outcomes: Counter = Counter()
-    with ctx.Pool(jobs, initializer=_init_worker,
-                  initargs=(db_url, world, human, response or ResponseModel(), progress)) as pool:
+    with ctx.Pool(jobs, initializer=_init_worker, initargs=(db_url, world, human, response, progress)) as pool:
         pending = pool.map_async(_run_participant, ids, chunksize=1)
         while True:
             try:
@@ -315,11 +458,7 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
         done += 1
         if on_progress is not None:
             on_progress(done, total)
-    for summary in summaries:
-        outcomes.update(summary["outcomes"])
-    return VirtualStudyResult(study_id=sid, participant_ids=ids, trials=sum(outcomes.values()),
-                              outcomes=dict(outcomes), seconds=time.perf_counter() - start, jobs=jobs,
-                              cpu_seconds=sum(x["cpu_s"] for x in summaries), human_params=human_params)
+    return summaries
 
 
 def _study_protocol(db_url: str, study_id: int | None) -> Protocol:

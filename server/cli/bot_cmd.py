@@ -42,6 +42,11 @@ ReflexTtcOpt = Annotated[float | None, typer.Option(
     "--reflex-ttc-s", help="the reflex acts below this time to contact, in s (default 1)")]
 
 
+class Engine(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
 class Safety(StrEnum):
     viable = "viable"
     one_step = "one-step"
@@ -169,7 +174,8 @@ def virtual_study(
     seed: Annotated[int, typer.Option(help="the study seed; the same seed gives the same study")] = 0,
     db: Annotated[str | None, typer.Option(help="database URL (env MERGE_STUDY_DB_URL); "
                                                 "default: SQLite under ./data/")] = None,
-    jobs: Annotated[int | None, typer.Option(min=1, help="worker processes (default: the core count)")] = None,
+    jobs: Annotated[int | None, typer.Option(
+        min=1, help="worker processes, or the local Ray's CPUs (default: the core count)")] = None,
     protocol: ProtocolOpt = None,
     study: Annotated[int | None, typer.Option(help="add the participants to this existing study "
                                                    "(default: a new study)")] = None,
@@ -177,10 +183,24 @@ def virtual_study(
     min_gap_m: GapOpt = None, signal_s: SignalOpt = None, min_speed_mps: MinSpeedOpt = None,
     reflex: ReflexOpt = None, reflex_ttc_s: ReflexTtcOpt = None, safety: SafetyOpt = None,
     progress: Annotated[bool, typer.Option(help="progress bar on stderr")] = True,
+    engine: Annotated[Engine, typer.Option(
+        help="local (worker processes on this machine) or ray (Ray tasks; pip install -e .[ray]; docs/ray.md)")
+    ] = Engine.local,
+    address: Annotated[str | None, typer.Option(
+        help="with --engine ray: the Ray cluster's address, e.g. 10.0.0.5:6379 (default: a local Ray of --jobs "
+             "CPUs)")] = None,
 ) -> None:
     """Run simulated participants through the study's protocol, schedule, flow and storage, in worker
-    processes, without the server. Their rows are flagged simulated. Prints a JSON summary."""
-    from server.bots.virtual import VirtualStudyError, run_virtual_study
+    processes (or Ray tasks), without the server. Their rows are flagged simulated. Prints a JSON summary."""
+    from server.bots.virtual import VirtualStudyError, ray_engine, run_virtual_study
+
+    if address is not None and engine != Engine.ray:
+        raise _fail("--address is the address of a Ray cluster: it needs --engine ray")
+    if engine == Engine.ray:
+        try:
+            ray_engine()  # before anything else: without Ray, say how to install it
+        except VirtualStudyError as exc:
+            raise _fail(str(exc)) from None
 
     humans = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
                      min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
@@ -201,7 +221,8 @@ def virtual_study(
 
     def run(on_progress):
         return run_virtual_study(db_url, proto, participants=participants, human=humans[0], world=world,
-                                 seed=seed, jobs=jobs, study_id=study, on_progress=on_progress)
+                                 seed=seed, jobs=jobs, study_id=study, on_progress=on_progress,
+                                 engine=engine.value, address=address)
 
     try:
         if progress:
