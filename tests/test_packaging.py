@@ -70,3 +70,10 @@ def test_licence_and_citation_agree_with_pyproject():
     assert 'title: "Collaborative Planning for Mixed-Autonomy Lane Merging"' in references
     assert re.findall(r"family-names: (\w+)", references) == ["Bansal", "Cosgun", "Nakhaei", "Fujimura"]
     assert "IROS" in references and "year: 2018" in references
+
+
+def test_ray_is_an_optional_extra_only_the_ray_engine_imports():
+    assert "ray" not in {_name(r) for r in PYPROJECT["project"]["dependencies"]}
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    assert [_name(r) for r in extras["ray"]] == ["ray"] and "ray" in {_name(r) for r in extras["test"]}
+    assert _imported_distributions()["ray"] == {"server/bots/virtual_ray.py"}
