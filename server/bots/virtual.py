@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
 from server.bots.drivers import DRIVERS, HumanDriver, make_driver
 from server.bots.keys import keys_for
@@ -184,46 +185,69 @@ def simulate_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world:
     return TrialRecord(spec.index, result, ticks, answers)
 
 
+def _intro_step(s: Session, participant_id: int, person: dict, step: str) -> None:
+    """Take one of the steps before the trials, if the participant is at it (a participant added to
+    an existing study goes on; a step already taken is skipped)."""
+    p = s.get(Participant, participant_id)
+    if p.step != step:
+        return
+    if step == flow.CONSENT:
+        flow.consent(s, p, True)
+    elif step == flow.DEMOGRAPHICS:
+        flow.demographics(s, p, **person)
+    else:
+        flow.instructions_read(s, p)
+
+
+INTRO = (flow.CONSENT, flow.DEMOGRAPHICS, flow.INSTRUCTIONS)
+
+
+def _begin_next(s: Session, participant_id: int, protocol: Protocol, world_kind: str) -> tuple[TrialSpec, int] | None:
+    p = s.get(Participant, participant_id)
+    if p.step != flow.TRIAL:
+        return None
+    spec = flow.current_spec(p)
+    return spec, flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=world_kind,
+                                  safety=protocol.planner.safety).id
+
+
+def _end(s: Session, participant_id: int, trial_id: int, record: TrialRecord) -> None:
+    queries.add_ticks(s, trial_id, record.ticks)
+    queries.finish_trial(s, trial_id, record.result)
+
+
+def _over(s: Session, participant_id: int, trial_id: int, record: TrialRecord) -> None:
+    flow.trial_over(s, s.get(Participant, participant_id), record.index, record.result.outcome)
+
+
+def _answer(s: Session, participant_id: int, trial_id: int, record: TrialRecord) -> None:
+    a = record.answers
+    flow.answer(s, s.get(Participant, participant_id), trial_index=record.index, q1=a.q1, q2=a.q2,
+                response_time_s=a.response_time_s)
+
+
+# after a trial, as the session worker (its end) and the questions page (trial_over, the answers) store it
+AFTER_TRIAL = (_end, _over, _answer)
+
+
 def store_start(db: Database, participant_id: int, person: dict) -> None:
-    """Consent, demographics and instructions, each in its own transaction as the server's routes do
-    (a step already taken is skipped: a participant added to an existing study goes on)."""
-    with db.session() as s:
-        p = s.get(Participant, participant_id)
-        if p.step == flow.CONSENT:
-            flow.consent(s, p, True)
-    with db.session() as s:
-        p = s.get(Participant, participant_id)
-        if p.step == flow.DEMOGRAPHICS:
-            flow.demographics(s, p, **person)
-    with db.session() as s:
-        p = s.get(Participant, participant_id)
-        if p.step == flow.INSTRUCTIONS:
-            flow.instructions_read(s, p)
+    """Consent, demographics and instructions, each in its own transaction as the server's routes do."""
+    for step in INTRO:
+        with db.session() as s:
+            _intro_step(s, participant_id, person, step)
 
 
 def begin_next(db: Database, participant_id: int, protocol: Protocol, world_kind: str) -> tuple[TrialSpec, int] | None:
     """The participant's next trial and the id of its row, begun; None when the participant drives no more."""
     with db.session() as s:
-        p = s.get(Participant, participant_id)
-        if p.step != flow.TRIAL:
-            return None
-        spec = flow.current_spec(p)
-        trial_id = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=world_kind,
-                                    safety=protocol.planner.safety).id
-    return spec, trial_id
+        return _begin_next(s, participant_id, protocol, world_kind)
 
 
 def store_trial(db: Database, participant_id: int, trial_id: int, record: TrialRecord) -> None:
-    """A begun trial's ticks, end and answers, as the session worker and the answer route store them."""
-    with db.session() as s:
-        queries.add_ticks(s, trial_id, record.ticks)
-        queries.finish_trial(s, trial_id, record.result)
-    with db.session() as s:
-        flow.trial_over(s, s.get(Participant, participant_id), record.index, record.result.outcome)
-    with db.session() as s:
-        a = record.answers
-        flow.answer(s, s.get(Participant, participant_id), trial_index=record.index, q1=a.q1, q2=a.q2,
-                    response_time_s=a.response_time_s)
+    """A begun trial's ticks, end and answers, each part in its own transaction as the server stores them."""
+    for part in AFTER_TRIAL:
+        with db.session() as s:
+            part(s, participant_id, trial_id, record)
 
 
 @dataclass
@@ -263,19 +287,24 @@ def simulate_participant(protocol: Protocol, participant_id: int, public_id: str
 
 
 def store_shard(db: Database, shard: Shard, protocol: Protocol, world_kind: str) -> Counter:
-    """Store a simulated participant through the flow, trial by trial; the outcomes stored."""
-    store_start(db, shard.participant_id, shard.person)
+    """Store a simulated participant through the same flow steps, in the same order, as a local
+    worker does, but in one transaction: a shard is stored whole or not at all, and one commit
+    instead of four per trial keeps the one process storing every shard fast. The outcomes stored."""
     outcomes: Counter = Counter()
-    for record in shard.trials:
-        begun = begin_next(db, shard.participant_id, protocol, world_kind)
-        if begun is None:
-            break
-        spec, trial_id = begun
-        if spec.index != record.index:
-            raise VirtualStudyError(f"participant {shard.participant_id} is at trial {spec.index}, "
-                                    f"but its shard holds trial {record.index}")
-        store_trial(db, shard.participant_id, trial_id, record)
-        outcomes[record.result.outcome] += 1
+    with db.session() as s:
+        for step in INTRO:
+            _intro_step(s, shard.participant_id, shard.person, step)
+        for record in shard.trials:
+            begun = _begin_next(s, shard.participant_id, protocol, world_kind)
+            if begun is None:
+                break
+            spec, trial_id = begun
+            if spec.index != record.index:
+                raise VirtualStudyError(f"participant {shard.participant_id} is at trial {spec.index}, "
+                                        f"but its shard holds trial {record.index}")
+            for part in AFTER_TRIAL:
+                part(s, shard.participant_id, trial_id, record)
+            outcomes[record.result.outcome] += 1
     return outcomes
 
 

@@ -20,6 +20,7 @@ so the server and the local engine never need it.
 from __future__ import annotations
 
 import logging
+import socket
 import time
 from collections.abc import Callable
 
@@ -44,6 +45,23 @@ def _participant_task(protocol: Protocol, participant_id: int, public_id: str, s
     return simulate_participant(protocol, participant_id, public_id, specs, world_kind, human, response, report)
 
 
+def unreachable(address: str, timeout_s: float = 5.0) -> str | None:
+    """Why the Ray head at `address` (`HOST:PORT` or `ray://HOST:PORT`) cannot be reached, or None.
+
+    `ray.init` retries an address where nothing listens for ever, so the command tries the port
+    first. `auto` (the cluster of this node) is left to Ray."""
+    if address == "auto":
+        return None
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return "not HOST:PORT"
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    return None
+
+
 class RayRun:
     """A connection to Ray for one virtual study: a local Ray of `jobs` CPUs started here (and shut
     down by `close`), the cluster at `address`, or the Ray this process is already connected to
@@ -52,6 +70,9 @@ class RayRun:
     def __init__(self, address: str | None, jobs: int):
         self.owned = not ray.is_initialized()
         if self.owned:
+            why = None if address is None else unreachable(address)
+            if why is not None:
+                raise VirtualStudyError(f"cannot reach the Ray cluster at {address}: {why}")
             options = dict(log_to_driver=False, logging_level=logging.WARNING)  # stdout is the JSON summary
             try:
                 if address is None:

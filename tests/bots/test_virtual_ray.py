@@ -138,12 +138,19 @@ def test_without_ray_the_ray_engine_is_a_one_line_error_naming_the_extra(tmp_pat
     assert not (tmp_path / "v.sqlite").exists()  # nothing was created
 
 
-def test_an_address_with_the_local_engine_is_a_one_line_error(tmp_path):
+@pytest.mark.parametrize(("args", "message"), [
+    (("--address", "10.0.0.5:6379"), "--address is the address of a Ray cluster: it needs --engine ray"),
+    (("--engine", "ray", "--address", "127.0.0.1:1"),
+     "cannot reach the Ray cluster at 127.0.0.1:1: Connection refused"),
+    (("--engine", "ray", "--address", "head-without-port"), "cannot reach the Ray cluster at head-without-port: "
+                                                             "not HOST:PORT"),
+], ids=["address-without-ray", "nothing-listening", "no-port"])
+def test_a_wrong_address_is_a_one_line_error_and_creates_nothing(tmp_path, args, message):
+    """(Ray itself retries an address where nothing listens for ever: the command tries the port first.)"""
     env = {k: v for k, v in os.environ.items() if k != "MERGE_STUDY_DB_URL"}
-    proc = subprocess.run([sys.executable, "-m", "server", "virtual-study", "--participants", "1", "--db",
-                           f"sqlite:///{tmp_path / 'v.sqlite'}", "--address", "10.0.0.5:6379", "--no-progress"],
-                          capture_output=True, text=True, timeout=120, cwd=tmp_path, env=env)
+    proc = subprocess.run([sys.executable, "-m", "server", "virtual-study", "--participants", "1", "--human", "gap",
+                           "--world", "kinematic", "--db", f"sqlite:///{tmp_path / 'v.sqlite'}", "--no-progress",
+                           *args], capture_output=True, text=True, timeout=120, cwd=tmp_path, env=env)
     assert proc.returncode == 2, (proc.stdout, proc.stderr)
-    assert proc.stderr.strip().splitlines() == [
-        "error: --address is the address of a Ray cluster: it needs --engine ray"]
+    assert proc.stderr.strip().splitlines() == [f"error: {message}"]
     assert not (tmp_path / "v.sqlite").exists()
