@@ -7,7 +7,9 @@ walk participants through `server.runtime.flow` exactly as the server's routes a
 consent, demographics, instructions, then for every trial of the participant's schedule
 `begin_trial`, the trial stepped to its end (the driver model holds keys, the keys give the human's
 action as the server maps them, the planner drives the robot), `add_ticks`, `finish_trial`,
-`trial_over` and the answers of the response model.
+`trial_over` and the answers of the response model. With the Ray engine (server/bots/virtual_ray.py)
+Ray tasks run the same parts away from the database (`simulate_participant`) and this process stores
+what they return through the same flow (`store_shard`).
 
 Reproducible: the study seed is `--seed`, every participant's public id (the key of its schedule) is
 derived from the seed, the human model with its parameters, the world and the participant's number,
