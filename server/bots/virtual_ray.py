@@ -142,7 +142,9 @@ class RayRun:
             except RayError as exc:
                 for ref in pending:
                     ray.cancel(ref, force=True)
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                cause = getattr(exc, "cause", None)  # a task's own exception (RayTaskError)
+                text = f"{type(cause).__name__}: {cause}" if cause is not None else str(exc).strip()
+                first = text.splitlines()[0] if text else type(exc).__name__
                 raise VirtualStudyError(f"a simulated participant failed on Ray: {first}") from None
             drain()  # every task put its messages before it returned
         finally:

@@ -12,6 +12,7 @@ import pytest
 import ray
 from sqlalchemy import inspect, select
 
+from server.bots.response import ResponseModel
 from server.bots.virtual import RAY_MISSING, HumanSpec, VirtualStudyError, participant_public_id, run_virtual_study
 from server.db import Database
 from server.db.models import Event, Participant, Response, Tick, Trial
@@ -109,6 +110,27 @@ def test_ray_adds_participants_to_an_existing_study_like_the_local_engine(both):
     third = participant_public_id(31, HumanSpec("gap"), "kinematic", 2)
     a, b = stored_study(urls["local"]), stored_study(urls["ray"])
     assert len(b) == 3 and b[third] == a[third] and len(b[third]["trials"]) == 19
+
+
+def test_a_failing_task_is_one_error_and_stores_nothing_of_its_participant(local_ray, protocol, tmp_path):
+    """A task that raises (here: a world no task can build) ends the run with the task's own error;
+    its participant stays created at consent, with no trial."""
+    from server.bots.virtual import prepare
+    from server.bots.virtual_ray import RayRun
+
+    url = f"sqlite:///{tmp_path / 'fail.sqlite'}"
+    db = Database(url)
+    db.upgrade()
+    _, ids = prepare(db, protocol, participants=1, human=HumanSpec("gap"), world="kinematic", seed=5)
+    run = RayRun(None, 2)
+    with pytest.raises(VirtualStudyError, match=r"failed on Ray: ValueError: unknown world 'flat'"):
+        run.run(url, ids, "flat", HumanSpec("gap"), ResponseModel(), 19, None)
+    run.close()
+    assert ray.is_initialized()  # not ours to shut down
+    with db.session() as s:
+        p = s.get(Participant, ids[0])
+        assert p.step == "consent" and s.scalars(select(Trial).where(Trial.participant_id == p.id)).all() == []
+    db.dispose()
 
 
 def test_an_address_without_the_ray_engine_is_refused_before_the_database(tmp_path, protocol):
