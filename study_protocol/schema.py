@@ -194,6 +194,23 @@ class Eligibility(_Strict):
 class Exclusions(_Strict):
     require_driving_licence: bool = True
     include_simulated: bool = False
+    min_fps: float | None = Field(None, gt=0, le=1000, description="a trial whose page drew fewer frames per "
+                                  "second (median) is excluded (None: no rule; the client's measurements)")
+    max_blur_s: float | None = Field(None, ge=0, le=86400, description="a trial during which the page was out of "
+                                     "focus or hidden for longer is excluded [s] (None: no rule)")
+
+
+class Rights(_Strict):
+    """A participant's rights: what a withdrawal does to their data."""
+
+    on_withdraw: Literal["delete", "flag"] = Field(
+        "delete", description="delete: the participant's answers, trials, ticks and events are deleted (an audit "
+        "row without the data stays); flag: kept in the database, flagged withdrawn, never exported or analysed")
+
+
+class Recruitment(_Strict):
+    max_completed: int | None = Field(None, ge=1, le=1_000_000, description="the study admits no new participant "
+                                      "once this many have completed it (None: no quota)")
 
 
 class StudyInfo(_Strict):
@@ -219,6 +236,8 @@ class Protocol(_Strict):
     crowdsourcing: Crowdsourcing = Crowdsourcing()
     exclusions: Exclusions = Exclusions()
     eligibility: Eligibility = Eligibility()
+    rights: Rights = Rights()
+    recruitment: Recruitment = Recruitment()
     # Markdown contents, filled in by the loader from `texts`; not written in the TOML file.
     text_content: dict[str, str] = Field(default_factory=dict)
 

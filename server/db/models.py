@@ -13,6 +13,10 @@ names follow ``NAMING`` so migrations name them the same on every backend.
 - ``Tick``: one row per simulation step (0.2 s) of a trial; robot/human state NULL once that car left.
 - ``Response``: the two answers after a trial (option values), at most one per trial.
 - ``Event``: connect / disconnect / resume / abort and the like, with time.
+- ``ClientMeasurement``: what the participant's page measured during one trial (device, frame rate,
+  round trip, focus), sent by the page at the trial's end; at most one per trial.
+- ``Deletion``: the append-only audit of deleted participant data (who, when, whose public id, why;
+  never the data). Triggers refuse UPDATE and DELETE on it (migration 0008).
 - ``Admin``: experimenter accounts (the password hash is made by the API, never stored in clear).
 """
 
@@ -143,6 +147,9 @@ class Participant(Base):
     completion_code: Mapped[str | None] = mapped_column(String(64))
     completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     simulated: Mapped[bool] = mapped_column(Boolean, default=False)
+    pilot: Mapped[bool] = mapped_column(Boolean, default=False)  # an experimenter's preview (never analysed)
+    withdrawn_at: Mapped[datetime | None] = mapped_column(UTCDateTime)  # the participant withdrew
+    data_deleted_at: Mapped[datetime | None] = mapped_column(UTCDateTime)  # their data were deleted (see deletions)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     last_seen_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
 
@@ -255,6 +262,49 @@ class Event(Base):
     kind: Mapped[str] = mapped_column(String(32))
     detail: Mapped[str] = mapped_column(Text, default="")
     at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class ClientMeasurement(Base):
+    """The page's own measurements of one trial (docs/protocol.md, "Client measurements")."""
+
+    __tablename__ = "client_measurements"
+
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id"), primary_key=True)
+    received_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    user_agent: Mapped[str] = mapped_column(String(512))
+    viewport_w: Mapped[int] = mapped_column(Integer)  # [CSS px]
+    viewport_h: Mapped[int] = mapped_column(Integer)
+    device_pixel_ratio: Mapped[float] = mapped_column(Double)
+    tz_offset_min: Mapped[int] = mapped_column(Integer)  # [min] UTC minus local time (JavaScript's sign)
+    keyboard_used: Mapped[bool] = mapped_column(Boolean)  # an arrow key was pressed in the drive
+    touch_only: Mapped[bool] = mapped_column(Boolean)  # the device has a touch screen and no fine pointer
+    frames: Mapped[int] = mapped_column(Integer)  # animation frames drawn
+    fps_median: Mapped[float | None] = mapped_column(Double)  # [1/s]
+    fps_p5: Mapped[float | None] = mapped_column(Double)  # [1/s] 5th percentile
+    frame_gaps: Mapped[int] = mapped_column(Integer)  # frame intervals over 100 ms
+    max_frame_gap_ms: Mapped[float | None] = mapped_column(Double)  # [ms]
+    rtt_median_ms: Mapped[float | None] = mapped_column(Double)  # [ms] ping/pong over the driving socket
+    rtt_max_ms: Mapped[float | None] = mapped_column(Double)
+    rtt_samples: Mapped[int] = mapped_column(Integer)
+    blur_count: Mapped[int] = mapped_column(Integer)  # times the window lost focus
+    blur_s: Mapped[float] = mapped_column(Double)  # [s] out of focus during the drive
+    hidden_s: Mapped[float] = mapped_column(Double)  # [s] the page hidden during the drive
+    focus_events: Mapped[str] = mapped_column(Text, default="[]")  # JSON [{"kind", "t_s"}], at most 200
+
+
+class Deletion(Base):
+    """One deletion of a participant's data. Append-only: no route changes it, triggers refuse it."""
+
+    __tablename__ = "deletions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id"), index=True)
+    participant_public_id: Mapped[str] = mapped_column(String(32))
+    kind: Mapped[str] = mapped_column(String(16))  # withdrawal (by the participant) / experimenter
+    actor: Mapped[str] = mapped_column(String(100))  # the admin's user name, or "participant"
+    reason: Mapped[str] = mapped_column(Text, default="")
+    trials_deleted: Mapped[int] = mapped_column(Integer, default=0)
 
 
 class Admin(Base):
