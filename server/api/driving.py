@@ -11,7 +11,7 @@ from urllib.parse import urlsplit
 from fastapi import APIRouter, WebSocket
 from pydantic import ValidationError
 
-from server.api.schemas import KeysMsg
+from server.api.schemas import KeysMsg, PingMsg
 from server.db import queries
 from server.runtime import flow
 from server.runtime import messages as m
@@ -105,7 +105,12 @@ async def drive(ws: WebSocket, token: str) -> None:
                 await _refuse(ws, CLOSE_FLOOD, "too many messages", "flood")
                 break
             try:
-                keys = KeysMsg.model_validate(json.loads(text))
+                data = json.loads(text)
+                if isinstance(data, dict) and data.get("type") == "ping":
+                    ping = PingMsg.model_validate(data)
+                    await manager.pong(live, ws, ping.id)
+                    continue
+                keys = KeysMsg.model_validate(data)
             except json.JSONDecodeError:
                 await _refuse(ws, CLOSE_BAD_MESSAGE, "bad message: not JSON", "bad_message")
                 break

@@ -2,15 +2,28 @@
 
 from __future__ import annotations
 
+import asyncio
 import hmac
+from typing import Annotated
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Path, Request
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from sqlalchemy import select
 
 from server.api.deps import DbDep, render_markdown
-from server.api.schemas import AnswersIn, ConsentIn, DemographicsIn, ErrorOut, InstructionsIn, ParticipantState
-from server.db import queries
+from server.api.schemas import (
+    INT32_MAX,
+    AnswersIn,
+    ClientMeasurementsIn,
+    ClientStoredOut,
+    ConsentIn,
+    DemographicsIn,
+    ErrorOut,
+    InstructionsIn,
+    ParticipantState,
+    WithdrawIn,
+)
+from server.db import queries, rights
 from server.db.models import Participant, Study, utcnow
 from server.runtime import flow
 from server.web_files import WEB_DIR, message_page
@@ -78,6 +91,55 @@ def post_answers(token: str, body: AnswersIn, db: DbDep) -> ParticipantState:
         return _state(p)
 
 
+@router.post("/api/p/{token}/withdraw", response_model=ParticipantState, responses=_ERRORS)
+async def post_withdraw(token: str, body: WithdrawIn, request: Request) -> ParticipantState:
+    """The participant withdraws, at any step. A running drive is stopped first (stored aborted by
+    its worker, the socket closed with 4411); then the protocol's `rights.on_withdraw` deletes their
+    data or flags it. Withdrawing again answers the same state."""
+    db = request.app.state.db
+
+    def lookup() -> tuple[int, bool]:
+        with db.session() as s:
+            p = _participant(s, token)
+            return p.id, p.withdrawn_at is not None or p.data_deleted_at is not None
+
+    pid, gone = await asyncio.to_thread(lookup)
+    if not gone:
+        await request.app.state.sessions.stop(pid, "the participant withdrew")
+
+    def commit() -> ParticipantState:
+        with db.session() as s:
+            p = _participant(s, token)
+            rights.withdraw(s, p, on_withdraw=flow.protocol_of(p).rights.on_withdraw)
+            s.flush()
+            return _state(p)
+
+    return await asyncio.to_thread(commit)
+
+
+@router.post("/api/p/{token}/trials/{trial_index}/client", response_model=ClientStoredOut, status_code=201,
+             responses={**_ERRORS, 404: {"model": ErrorOut}})
+def post_client(token: str, trial_index: Annotated[int, Path(ge=0, le=INT32_MAX)], body: ClientMeasurementsIn,
+                db: DbDep) -> ClientStoredOut:
+    """The page's own measurements of a drive that has ended, stored once with its trial."""
+    with db.session() as s:
+        p = _participant(s, token)
+        if p.step in (flow.WITHDRAWN, flow.REMOVED):
+            raise flow.FlowError(410, "finished", "this participant has left the study", p.step)
+        trial = queries.trial_by_index(s, p, trial_index)
+        if trial is None:
+            raise flow.FlowError(404, "unknown_trial", f"trial {trial_index} was not driven", p.step)
+        if trial.outcome is None:
+            raise flow.FlowError(409, "not_ended", f"trial {trial_index} has not ended yet", p.step)
+        values = body.model_dump(exclude={"focus_events"})
+        events = [e.model_dump() for e in body.focus_events]
+        try:
+            rights.store_client(s, trial, values, events)
+        except rights.AlreadyRecorded as exc:
+            raise flow.FlowError(409, "already_recorded", str(exc), p.step) from None
+        return ClientStoredOut(trial_index=trial_index, stored=True)
+
+
 # --- links ------------------------------------------------------------------------------------
 
 @router.get("/p/{token}", response_class=HTMLResponse, include_in_schema=False)
@@ -100,6 +162,7 @@ def join(study_token: str, request: Request, db: DbDep):
             return message_page("Study not open", "This study is not taking part in new participants right now. "
                                 "Please try again later.", status_code=409)
         protocol = queries.get_protocol(study)
+        full = rights.study_full(s, study)
         external_id = (request.query_params.get(protocol.crowdsourcing.external_id_param) or "").strip()[:200] or None
         label = (request.query_params.get("label") or "").strip()[:200] or None
         # a bot piloting the study says so; the flag only ever removes a participant from the analysis
@@ -116,6 +179,11 @@ def join(study_token: str, request: Request, db: DbDep):
                                 "To continue, open the study in the browser you started in, or go to the "
                                 "address your browser showed on your first visit (it contains /p/ and a "
                                 "long code).", status_code=409)
+        if p is None and full:
+            # the protocol's quota of completed participants is reached: nobody new is admitted
+            return message_page("This study is full", "Thank you for your interest. This study has all the "
+                                "participants it needs and is not taking part in anyone new. You can close "
+                                "this page.", status_code=409)
         if p is None:
             p = queries.create_participant(s, study, label=label, external_id=external_id, simulated=simulated)
             queries.log_event(s, p, "joined", "study-wide link")

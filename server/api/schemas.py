@@ -39,6 +39,44 @@ class AnswersIn(_In):
     response_time_s: float | None = Field(default=None, ge=0, le=86400)
 
 
+class WithdrawIn(_In):
+    confirm: Literal[True]  # the confirm page's button: a withdrawal is never a side effect of another request
+
+
+class FocusEventIn(_In):
+    kind: Literal["blur", "focus", "hidden", "visible"]
+    t_s: float = Field(ge=0, le=86400)  # [s] from the start of the drive's page
+
+
+class ClientMeasurementsIn(_In):
+    """What the page measured during one drive (docs/protocol.md, "Client measurements"); bounded."""
+
+    user_agent: str = Field(max_length=512)
+    viewport_w: int = Field(ge=0, le=100_000)  # [CSS px] window.innerWidth
+    viewport_h: int = Field(ge=0, le=100_000)
+    device_pixel_ratio: float = Field(gt=0, le=20)
+    tz_offset_min: int = Field(ge=-1440, le=1440)  # Date.getTimezoneOffset(): UTC minus local [min]
+    keyboard_used: bool
+    touch_only: bool
+    frames: int = Field(ge=0, le=10_000_000)
+    fps_median: float | None = Field(default=None, ge=0, le=1000)
+    fps_p5: float | None = Field(default=None, ge=0, le=1000)
+    frame_gaps: int = Field(ge=0, le=10_000_000)  # frame intervals over 100 ms
+    max_frame_gap_ms: float | None = Field(default=None, ge=0, le=86_400_000)
+    rtt_median_ms: float | None = Field(default=None, ge=0, le=600_000)
+    rtt_max_ms: float | None = Field(default=None, ge=0, le=600_000)
+    rtt_samples: int = Field(ge=0, le=100_000)
+    blur_count: int = Field(ge=0, le=100_000)
+    blur_s: float = Field(ge=0, le=86400)
+    hidden_s: float = Field(ge=0, le=86400)
+    focus_events: list[FocusEventIn] = Field(default_factory=list, max_length=200)
+
+
+class ClientStoredOut(BaseModel):
+    trial_index: int
+    stored: bool
+
+
 class OptionOut(BaseModel):
     value: int
     label: str
@@ -69,7 +107,7 @@ class CompletionOut(BaseModel):
 
 class ParticipantState(BaseModel):
     step: Literal["consent", "demographics", "instructions", "trial", "questions", "debrief", "declined",
-                  "screened_out"]
+                  "screened_out", "withdrawn", "removed"]
     trial_index: int
     trials_total: int
     practice: bool
@@ -105,6 +143,15 @@ class KeysMsg(_In):
     left: bool = False
     right: bool = False
     seq: int | None = Field(default=None, ge=0, le=INT32_MAX)
+
+
+class PingMsg(_In):
+    """The page's round-trip probe: the server answers `pong` with the same id at once."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    type: Literal["ping"]
+    id: int = Field(ge=0, le=INT32_MAX)
 
 
 # --- WebSocket: server -> page (documented shapes; built as dicts on the hot path) -------------
@@ -173,6 +220,11 @@ class TrialEndMsg(BaseModel):
     next_step: str | None
 
 
+class PongMsg(BaseModel):
+    type: Literal["pong"]
+    id: int
+
+
 class ErrorMsg(BaseModel):
     type: Literal["error"]
     code: str
@@ -200,6 +252,6 @@ class PreviewOut(BaseModel):
 
 
 SERVER_MESSAGES = {"hello": HelloMsg, "frame": FrameMsg, "countdown": CountdownMsg, "paused": PausedMsg,
-                   "trial_end": TrialEndMsg, "error": ErrorMsg}
+                   "trial_end": TrialEndMsg, "error": ErrorMsg, "pong": PongMsg}
 
 ParticipantState.model_rebuild()  # its `preview` is defined below it, beside the socket shapes it reuses

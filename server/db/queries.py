@@ -159,14 +159,14 @@ def set_study_status(s: Session, study: Study, status: str) -> Study:
 
 # --- participants ------------------------------------------------------------------------------
 def create_participant(s: Session, study: Study, *, label: str | None = None, external_id: str | None = None,
-                       simulated: bool = False) -> Participant:
-    """A new participant with a fresh public id and access token."""
+                       simulated: bool = False, pilot: bool = False) -> Participant:
+    """A new participant with a fresh public id and access token (`pilot`: the experimenter's preview)."""
     if external_id is not None:
         if not external_id:
             raise ValueError("external id is empty")
         if participant_by_external_id(s, study, external_id) is not None:
             raise DuplicateParticipant(f"external id {external_id!r} already joined study {study.id}")
-    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated))
+    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated), pilot=bool(pilot))
     s.add(p)
     s.flush()
     return p

@@ -2,8 +2,10 @@
 
 consent -> demographics -> instructions -> trial -> questions -> (trial -> questions)... -> debrief
 (`declined` ends it for a participant who does not consent; `screened_out` right after the
-demographics for one whose answers do not meet the protocol's [eligibility]). The transitions below are the only way
-the flow moves; the HTTP routes and the driving socket call them and nothing else changes `step`.
+demographics for one whose answers do not meet the protocol's [eligibility]; `withdrawn` at any step
+for one who withdraws, `removed` for one whose data the experimenter deleted: server/db/rights.py).
+The transitions below are the only way the flow moves; the HTTP routes and the driving socket call
+them and nothing else changes `step`.
 Every function takes an open SQLAlchemy session and leaves committing to the caller, so each request
 is one transaction.
 """
@@ -23,7 +25,8 @@ from study_protocol.schema import Protocol
 
 CONSENT, DEMOGRAPHICS, INSTRUCTIONS, TRIAL, QUESTIONS, DEBRIEF, DECLINED, SCREENED_OUT = (
     "consent", "demographics", "instructions", "trial", "questions", "debrief", "declined", "screened_out")
-FINISHED = (DEBRIEF, DECLINED, SCREENED_OUT)
+WITHDRAWN, REMOVED = "withdrawn", "removed"  # left the study: withdrew, or their data were deleted (db/rights.py)
+FINISHED = (DEBRIEF, DECLINED, SCREENED_OUT, WITHDRAWN, REMOVED)
 
 GENDERS: tuple[tuple[str, str], ...] = (
     ("female", "Female"), ("male", "Male"), ("non_binary", "Non-binary"),

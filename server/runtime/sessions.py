@@ -29,6 +29,8 @@ log = logging.getLogger("merge_study.sessions")
 
 CLOSE_REPLACED = 4000
 CLOSE_INTERNAL = 1011
+CLOSE_WITHDRAWN = 4411  # the participant withdrew (or the experimenter deleted their data) during the drive
+STOP_WAIT_S = 15.0  # how long `stop` waits for the worker to store the stopped trial
 
 
 @dataclass
@@ -49,6 +51,8 @@ class LiveTrial:
     grace_task: asyncio.Task | None = None
     pump_task: asyncio.Task | None = None
     send_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    ended: asyncio.Event = field(default_factory=asyncio.Event)
+    stop_close: tuple[int, str] | None = None  # the close code and reason of a stop (withdrawal)
 
     def hello(self, resumed: bool) -> dict:
         p, s = self.protocol, self.spec
@@ -178,6 +182,10 @@ class SessionManager:
     async def keys(self, lt: LiveTrial, keys: m.Keys) -> None:
         lt.worker.send(keys)
 
+    async def pong(self, lt: LiveTrial, ws: WebSocket, ping_id: int) -> None:
+        """Answer the page's round-trip probe on its own socket (never to spectators)."""
+        await _send(ws, lt.send_lock, {"type": "pong", "id": ping_id})
+
     async def detach(self, lt: LiveTrial, ws: WebSocket) -> None:
         """The socket closed: pause the trial and give the participant the grace period."""
         async with self._lock(lt.participant_id):
@@ -190,6 +198,25 @@ class SessionManager:
             lt.state = "paused"
             lt.grace_task = asyncio.create_task(self._grace(lt))
         await asyncio.to_thread(self._event, lt.participant_id, "disconnect", "", lt.trial_id)
+
+    async def stop(self, participant_id: int, reason: str) -> bool:
+        """Stop the participant's running trial for good (a withdrawal, a deletion): the worker
+        stores it as aborted with `reason`, and the socket closes with CLOSE_WITHDRAWN. Returns
+        whether the trial was stored before STOP_WAIT_S (False: nothing was running, or the worker
+        did not answer in time)."""
+        lt = self.live.get(participant_id)
+        if lt is None:
+            return False
+        lt.stop_close = (CLOSE_WITHDRAWN, "withdrawn")
+        if lt.grace_task is not None:
+            lt.grace_task.cancel()
+        lt.worker.send(m.Abort(reason))
+        try:
+            await asyncio.wait_for(lt.ended.wait(), STOP_WAIT_S)
+        except TimeoutError:
+            log.error("trial %s: the worker did not store the stop within %.0f s", lt.trial_id, STOP_WAIT_S)
+            return False
+        return True
 
     async def _grace(self, lt: LiveTrial) -> None:
         await asyncio.sleep(lt.protocol.trial.grace_period_s)
@@ -232,7 +259,11 @@ class SessionManager:
             self.pool.release(lt.worker)
             ws, lt.ws = lt.ws, None
         if ws is not None:
-            if failure is None and outcome != "aborted":
+            if lt.stop_close is not None:
+                await _send(ws, lt.send_lock, {"type": "error", "code": "withdrawn",
+                                               "message": "the drive was stopped: you have left the study"})
+                await _close(ws, *lt.stop_close)
+            elif failure is None and outcome != "aborted":
                 await _send(ws, lt.send_lock, {"type": "trial_end", "outcome": outcome, "next_step": next_step})
                 await _close(ws, 1000, "trial over")
             else:
@@ -241,6 +272,7 @@ class SessionManager:
                 await _close(ws, CLOSE_INTERNAL, "internal error")
         for spectator in list(lt.spectators):
             await _close(spectator, 1000, "trial over")
+        lt.ended.set()
 
     async def _send(self, lt: LiveTrial, msg: dict) -> None:
         if lt.ws is not None:
