@@ -7,8 +7,17 @@ are left out. The rules (the protocol's `exclusions` table and the study design)
 3. participants without a driving licence (when the protocol requires one; an unrecorded licence
    counts as none);
 4. simulated participants and simulated trials, unless simulated data are asked for;
-5. aborted trials (the participant dropped out of the trial; its record is incomplete), and trials
-   without an outcome (still running when the data were exported).
+5. the experimenter's pilots (`pilot`, a preview from the admin page), left out like simulated data
+   (and included with them when asked for);
+6. aborted trials (the participant dropped out of the trial; its record is incomplete), and trials
+   without an outcome (still running when the data were exported);
+7. when the protocol sets `exclusions.min_fps`: trials whose page drew fewer frames per second
+   (median, `client_fps_median`) than that;
+8. when the protocol sets `exclusions.max_blur_s`: trials during which the page was out of focus or
+   hidden longer than that (`client_lost_focus_s`).
+Trials without the client's measurements (bots, exports from before they were recorded) are not
+excluded by rules 7 and 8; a note counts them when a rule is set.
+Withdrawn and deleted participants are not in the export at all (server/db/export.py).
 Participants screened out by the protocol's eligibility rules (step `screened_out`) have no trials, so
 no rule needs to remove them; they are never analysed, and a note counts them.
 """
@@ -68,6 +77,13 @@ def apply_exclusions(data: ExportData, protocol: Protocol, *, include_simulated:
     known = trials["participant_id"].isin(parts.index)
     licence = trials["participant_id"].map(parts["driving_licence"]).fillna(False).astype(bool)
     sim_participant = trials["participant_id"].map(parts["simulated"]).fillna(False).astype(bool)
+    pilot = (trials["participant_id"].map(parts["pilot"]).fillna(False).astype(bool) if "pilot" in parts.columns
+             else pd.Series(False, index=trials.index))
+    rules_ = protocol.exclusions
+    fps = trials["client_fps_median"] if "client_fps_median" in trials.columns else pd.Series(
+        float("nan"), index=trials.index)
+    lost = trials["client_lost_focus_s"] if "client_lost_focus_s" in trials.columns else pd.Series(
+        float("nan"), index=trials.index)
 
     rules: list[tuple[str, str, pd.Series, bool]] = [
         ("practice", "practice trials", trials["practice"].astype(bool), True),
@@ -75,8 +91,13 @@ def apply_exclusions(data: ExportData, protocol: Protocol, *, include_simulated:
         ("no_driving_licence", "participants without a driving licence", known & ~licence, need_licence),
         ("simulated", "simulated participants and trials",
          sim_participant | trials["simulated"].astype(bool), not include_sim),
+        ("pilot", "the experimenter's pilots", pilot, not include_sim),
         ("aborted", "aborted trials and trials that never ended",
          (trials["outcome"] == "aborted") | trials["outcome"].isna(), True),
+        ("low_fps", f"trials whose page drew fewer than {rules_.min_fps:g} frames per second (median)"
+         if rules_.min_fps is not None else "", fps < (rules_.min_fps or 0), rules_.min_fps is not None),
+        ("lost_focus", f"trials with the page out of focus or hidden for more than {rules_.max_blur_s:g} s"
+         if rules_.max_blur_s is not None else "", lost > (rules_.max_blur_s or 0), rules_.max_blur_s is not None),
     ]
     keep = pd.Series(True, index=trials.index)
     steps: list[ExclusionStep] = []
@@ -90,6 +111,11 @@ def apply_exclusions(data: ExportData, protocol: Protocol, *, include_simulated:
         steps.append(ExclusionStep(rule=rule, description=description, participants=len(before - after),
                                    trials=int(removed.sum())))
     notes = []
+    if rules_.min_fps is not None or rules_.max_blur_s is not None:
+        unmeasured = int((keep & fps.isna() & lost.isna()).sum())
+        if unmeasured:
+            notes.append(f"{unmeasured} analysed trial(s) have no measurements of the participant's page (bots, or "
+                         "data from before they were recorded); the frame-rate and focus rules could not judge them.")
     if "step" in parts.columns and (screened := int((parts["step"] == "screened_out").sum())):
         notes.append(f"{screened} participant(s) were screened out after the demographics (the protocol's "
                      "eligibility rules) and drove no trial; they are not analysed.")

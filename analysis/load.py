@@ -15,14 +15,14 @@ import pandas as pd
 from study_protocol.loader import protocol_from_json
 from study_protocol.schema import Protocol
 
-PARTICIPANT_BOOLS = ("driving_licence", "simulated", "completed")
+PARTICIPANT_BOOLS = ("driving_licence", "simulated", "completed", "pilot")
 TRIAL_BOOLS = ("practice", "simulated", "collision", "human_success", "robot_success")
 RESPONSE_BOOLS = ("practice",)
 TICK_BOOLS = ("collision", "planner_exact", "safety_override")
 
 TRIAL_FLOATS = ("road_length_m", "alpha", "human_merge_time_s", "robot_merge_time_s", "human_reward",
                 "robot_reward", "q1_value", "q2_value", "duration_s", "human_start_speed_mps",
-                "robot_start_speed_mps")
+                "robot_start_speed_mps", "client_fps_median", "client_lost_focus_s")
 TICK_FLOATS = ("t_s", "human_y_m", "human_x_m", "human_v_mps", "human_lane", "robot_y_m", "robot_x_m",
                "robot_v_mps", "robot_lane", "human_reward", "robot_reward")
 

@@ -59,7 +59,7 @@ def simulated_only(study: AnalysedStudy) -> int:
     (every trial simulated, e.g. a pilot with `merge-study virtual-study`); 0 otherwise."""
     if study.n_trials or study.include_simulated:
         return 0
-    return next((step.trials for step in study.exclusions if step.rule == "simulated"), 0)
+    return sum(step.trials for step in study.exclusions if step.rule in ("simulated", "pilot"))
 
 
 SIMULATED_ONLY = ("No trial analysed: all {n} trials left after the earlier exclusions are simulated (virtual "

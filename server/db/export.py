@@ -4,14 +4,15 @@
 
 writes, into ``out_dir``:
 - ``studies.csv``, ``participants.csv``, ``trials.csv``, ``responses.csv``, ``ticks.csv``,
-  ``events.csv``: one row per study / participant / trial / answered trial / tick / event;
+  ``events.csv``, ``client.csv``: one row per study / participant / trial / answered trial / tick /
+  event / trial measured by the participant's page; withdrawn and deleted participants are left out;
 - ``ticks.parquet`` as well when pyarrow is installed (the same columns, typed);
 - ``protocol_study<ID>.json``: each study's protocol, as stored (canonical JSON);
 - ``codebook.md``: every column of every table with its type, unit and meaning, and each study's
   questions with their option values and labels.
 
 The returned dict maps "studies", "participants", "trials", "responses", "ticks", "events",
-"codebook", "ticks_parquet" (if written) and "protocol_<ID>" to the files.
+"client", "codebook", "ticks_parquet" (if written) and "protocol_<ID>" to the files.
 
 Format: UTF-8 CSV, comma-separated, one header row, ``\\n`` line ends. Booleans are ``True`` /
 ``False``; a missing value is an empty field; floats are written in full (shortest repr that reads
@@ -40,7 +41,7 @@ from sqlalchemy import Connection, Engine, func, select
 from server import provenance
 from server.db.database import Database
 from server.db.engine import command_url
-from server.db.models import Event, Participant, Response, Study, Tick, Trial
+from server.db.models import ClientMeasurement, Event, Participant, Response, Study, Tick, Trial
 from server.db.queries import ANSWER_COLUMNS, questions
 from study_protocol.loader import protocol_from_json
 from study_protocol.schema import Protocol
@@ -68,6 +69,8 @@ _TRIAL_INDEX = _c("trial_index", "integer", "", "position in the participant's s
                   "trial, analysed trials follow in the order they were run")
 _PRACTICE = _c("practice", "boolean", "", "a practice trial (never analysed)")
 _SIMULATED = _c("simulated", "boolean", "", "the participant was a bot (virtual study), not a person")
+_PILOT = _c("pilot", "boolean", "", "the experimenter's own preview run from the admin page (never analysed, like "
+            "simulated data)")
 
 
 def _q(col: str, which: str) -> list[Col]:
@@ -95,7 +98,7 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _PID, _STUDY,
         _c("label", "string", "", "label given by the experimenter (empty if none)"),
         _c("external_id", "string", "", "crowdsourcing id, e.g. the Prolific PID (empty if none)"),
-        _SIMULATED,
+        _SIMULATED, _PILOT,
         _c("gender", "string", "", "self-reported gender, as answered (empty if not answered)"),
         _c("age", "integer", "years", "self-reported age"),
         _c("driving_licence", "boolean", "", "self-reported: holds a driving licence"),
@@ -153,6 +156,35 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("ended_at", "datetime", "UTC", "when the trial ended (empty: never ended)"),
         *_q("q1", "first"), *_q("q2", "second"),
         _c("response_time_s", "float", "s", "time from showing the questions to the answer (empty: not answered)"),
+        _c("client_fps_median", "float", "1/s", "frames per second the participant's page drew during the drive, "
+           "median (client.csv; empty: not measured, e.g. bots)"),
+        _c("client_lost_focus_s", "float", "s", "time the page was out of focus or hidden during the drive, the "
+           "larger of client.csv's blur_s and hidden_s (empty: not measured)"),
+    ),
+    "client": (
+        _PID, _c("trial_id", "integer", "", "the trial's id (trials.csv)"), _TRIAL_INDEX,
+        _c("received_at", "datetime", "UTC", "when the page sent the measurements (at the drive's end)"),
+        _c("user_agent", "string", "", "the browser's user agent string"),
+        _c("viewport_w", "integer", "CSS px", "width of the browser window's viewport (window.innerWidth)"),
+        _c("viewport_h", "integer", "CSS px", "height of the viewport (window.innerHeight)"),
+        _c("device_pixel_ratio", "float", "", "device pixels per CSS pixel (window.devicePixelRatio)"),
+        _c("tz_offset_min", "integer", "min", "UTC minus local time (JavaScript's getTimezoneOffset; -60 = UTC+1)"),
+        _c("keyboard_used", "boolean", "", "an arrow key was pressed during the drive"),
+        _c("touch_only", "boolean", "", "the device has a touch screen and no mouse or other fine pointer"),
+        _c("frames", "integer", "", "animation frames the page drew during the drive"),
+        _c("fps_median", "float", "1/s", "frames per second, median (1000 / median frame interval in ms)"),
+        _c("fps_p5", "float", "1/s", "frames per second, 5th percentile (1000 / 95th percentile frame interval)"),
+        _c("frame_gaps", "integer", "", "frame intervals longer than 100 ms (the page stalled)"),
+        _c("max_frame_gap_ms", "float", "ms", "the longest frame interval"),
+        _c("rtt_median_ms", "float", "ms", "round trip page -> server -> page, median of ping/pong over the "
+           "driving socket (every 2 s)"),
+        _c("rtt_max_ms", "float", "ms", "the longest round trip measured"),
+        _c("rtt_samples", "integer", "", "round trips measured"),
+        _c("blur_count", "integer", "", "times the window lost focus during the drive"),
+        _c("blur_s", "float", "s", "time the window was out of focus during the drive"),
+        _c("hidden_s", "float", "s", "time the page was hidden (another tab, minimised) during the drive"),
+        _c("focus_events", "string", "", "JSON list of the focus and visibility events, "
+           "[{\"kind\": blur|focus|hidden|visible, \"t_s\": seconds from the drive's page opening}], at most 200"),
     ),
     "responses": (
         _STUDY, _PID,
@@ -353,7 +385,8 @@ def _participant_rows(conn: Connection, where) -> Iterable[dict]:
     for r in _mappings(conn.execute(q)):
         yield {
             "participant_id": r.public_id, "study_id": r.study_id, "label": r.label, "external_id": r.external_id,
-            "simulated": r.simulated, "gender": r.gender, "age": r.age, "driving_licence": r.driving_licence,
+            "simulated": r.simulated, "pilot": r.pilot, "gender": r.gender, "age": r.age,
+            "driving_licence": r.driving_licence,
             "consent_at": r.consent_at, "step": r.step, "current_trial_index": r.current_trial_index,
             "completed": r.completed_at is not None or r.step == "done", "completed_at": r.completed_at,
             "completion_code": r.completion_code, "created_at": r.created_at, "last_seen_at": r.last_seen_at,
@@ -363,10 +396,11 @@ def _participant_rows(conn: Connection, where) -> Iterable[dict]:
 
 def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[dict]:
     n_ticks = select(Tick.trial_id.label("tid"), func.count().label("n")).group_by(Tick.trial_id).subquery()
-    T, P, R = Trial, Participant, Response
-    q = (select(T, P.study_id, P.public_id, P.simulated, R.q1, R.q2, R.response_time_s, n_ticks.c.n.label("n_ticks"))
+    T, P, R, C = Trial, Participant, Response, ClientMeasurement
+    q = (select(T, P.study_id, P.public_id, P.simulated, R.q1, R.q2, R.response_time_s, n_ticks.c.n.label("n_ticks"),
+                C.fps_median.label("client_fps"), C.blur_s.label("client_blur"), C.hidden_s.label("client_hidden"))
          .join(P, P.id == T.participant_id).outerjoin(R, R.trial_id == T.id)
-         .outerjoin(n_ticks, n_ticks.c.tid == T.id)
+         .outerjoin(n_ticks, n_ticks.c.tid == T.id).outerjoin(C, C.trial_id == T.id)
          .where(where).order_by(P.study_id, P.id, T.index))
     for r in _mappings(conn.execute(q)):
         yield {
@@ -383,7 +417,19 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
             "human_reward": r.human_reward, "robot_reward": r.robot_reward, "duration_s": r.duration_s,
             "n_ticks": r.n_ticks or 0, "started_at": r.started_at, "ended_at": r.ended_at,
             **_answers(labels[r.study_id], r.q1, r.q2), "response_time_s": r.response_time_s,
+            "client_fps_median": r.client_fps,
+            "client_lost_focus_s": None if r.client_blur is None else max(r.client_blur, r.client_hidden),
         }
+
+
+def _client_rows(conn: Connection, where) -> Iterable[dict]:
+    C, T, P = ClientMeasurement, Trial, Participant
+    q = (select(C, T.index, P.public_id).join(T, T.id == C.trial_id).join(P, P.id == T.participant_id)
+         .where(where).order_by(P.study_id, P.id, T.index))
+    for r in _mappings(conn.execute(q)):
+        yield {"participant_id": r.public_id, "trial_index": r.index,
+               **{c.name: getattr(r, c.name) for c in TABLES["client"] if c.name not in ("participant_id",
+                                                                                      "trial_index")}}
 
 
 def _response_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[dict]:
@@ -455,8 +501,10 @@ def codebook_markdown(studies: list[tuple[int, str, str, Protocol]], files: list
     w("- Rows are sorted by study, participant (in the order they joined), trial index and tick.\n")
     w("- Coordinates (ticks): `y` along the road from the start line, `x` across it from the right edge; "
       "lane 0 is the right lane. A car's columns are empty once it has left the road.\n")
-    w("- Exclusions are the analysis' business: practice trials, simulated participants and trials that did "
-      "not end are exported and flagged (`practice`, `simulated`, `outcome`).\n")
+    w("- Exclusions are the analysis' business: practice trials, simulated participants, the experimenter's "
+      "pilots and trials that did not end are exported and flagged (`practice`, `simulated`, `pilot`, "
+      "`outcome`).\n")
+    w("- Participants who withdrew, and participants whose data were deleted, are not exported at all.\n")
     w(f"- Files: {', '.join(f'`{f}`' for f in files)}.\n\n")
     w("## Studies and questions\n\n")
     if not studies:
@@ -517,7 +565,9 @@ def _export(db: Database, out: Path, study_id: int | None) -> dict[str, Path]:
         ids = [s.id for s in studies]
         protocols = {s.id: protocol_from_json(s.protocol_json) for s in studies}
         labels = {sid: _labels(p) for sid, p in protocols.items()}
-        where = Participant.study_id.in_(ids)
+        # withdrawn participants (data flagged) and deleted ones (a tombstone is left) are never exported
+        where = Participant.study_id.in_(ids) & Participant.withdrawn_at.is_(None) & \
+            Participant.data_deleted_at.is_(None)
         counts = dict(conn.execute(select(Participant.study_id, func.count()).where(where)
                                    .group_by(Participant.study_id)).all())
         try:
@@ -531,6 +581,7 @@ def _export(db: Database, out: Path, study_id: int | None) -> dict[str, Path]:
                 "responses": _response_rows(conn, where, labels),
                 "ticks": _tick_rows(conn, where),
                 "events": _event_rows(conn, where),
+                "client": _client_rows(conn, where),
             }
             for table, rows in tables.items():
                 csv_table = _CsvTable(part(f"{table}.csv"), TABLES[table])

@@ -479,12 +479,12 @@ def condition_counts(s: Session, study: Study, *, include_practice: bool = False
                                                                              "aborted")),
                 func.sum(case((Trial.collision_cause.in_(("robot", "both")), 1), else_=0)),
                 func.sum(case((Trial.collision_cause == "human", 1), else_=0)))
-         .join(Participant).where(Participant.study_id == study.id)
+         .join(Participant).where(Participant.study_id == study.id, Participant.withdrawn_at.is_(None))
          .group_by(Trial.road_length_m, Trial.alpha))
     if not include_practice:
         q = q.where(Trial.practice.is_(False))
-    if not include_simulated:
-        q = q.where(Participant.simulated.is_(False))
+    if not include_simulated:  # the experimenter's pilots are counted with the bots
+        q = q.where(Participant.simulated.is_(False), Participant.pilot.is_(False))
     found = {(r[0], r[1]): r[2:] for r in s.execute(q)}
     out = []
     for cond in get_protocol(study).conditions.all():

@@ -13,7 +13,7 @@ import sys
 
 from fastapi import APIRouter, FastAPI
 
-from server.api.admin import auth, dashboard, data, links, live, pages, studies, trials
+from server.api.admin import auth, dashboard, data, links, live, pages, rights, studies, trials
 from server.api.admin.context import AdminContext
 from server.db import Database, queries
 from server.db.engine import command_url
@@ -24,7 +24,7 @@ FIRST_RUN_HINT = ("No admin account yet: create one with `merge-study admin crea
                   "(then log in at /admin)")  # {db}: the server's database (command_url)
 
 router = APIRouter()
-for _module in (pages, auth, studies, links, dashboard, live, trials, data):
+for _module in (pages, auth, studies, links, dashboard, live, trials, data, rights):
     if hasattr(_module, "public"):
         router.include_router(_module.public)
     router.include_router(_module.router)

@@ -7,12 +7,20 @@ from dataclasses import asdict
 from fastapi import APIRouter, Query, Request
 from sqlalchemy import select
 
-from server.api.admin.schemas import BalanceOut, ConditionRow, DashboardOut, ExclusionRow, ParticipantRow
+from server.api.admin.schemas import (
+    BalanceOut,
+    ClientFlagRow,
+    ConditionRow,
+    DashboardOut,
+    ExclusionRow,
+    ParticipantRow,
+    QuotaOut,
+)
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study, live_participant_ids, study_out
 from server.api.guards import DbId
-from server.db import queries
-from server.db.models import Event, Participant, Trial
+from server.db import queries, rights
+from server.db.models import ClientMeasurement, Event, Participant, Trial
 from server.runtime import flow
 
 router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRoute, dependencies=DOCUMENTED)
@@ -21,7 +29,38 @@ _STEP_STATUS = {
     "consent": "reading consent", "demographics": "demographics", "instructions": "reading instructions",
     "trial": "ready to drive", "questions": "answering questions", flow.DEBRIEF: "completed", "done": "completed",
     flow.DECLINED: "declined consent", flow.SCREENED_OUT: "screened out",
+    flow.WITHDRAWN: "withdrawn", flow.REMOVED: "data deleted",
 }
+# The dashboard flags a trial whose page drew fewer frames per second (median) than the protocol's
+# exclusions.min_fps, else this; or that lost focus / was hidden longer than max_blur_s, else this.
+FLAG_MIN_FPS, FLAG_MAX_BLUR_S = 30.0, 0.0
+
+
+def client_flags(s, study, protocol) -> list[ClientFlagRow]:
+    """Trials whose page drew slowly or lost focus (the client's measurements), and whether the
+    protocol's rules exclude them from the analysis."""
+    rules = protocol.exclusions
+    min_fps = rules.min_fps if rules.min_fps is not None else FLAG_MIN_FPS
+    max_blur = rules.max_blur_s if rules.max_blur_s is not None else FLAG_MAX_BLUR_S
+    rows = s.execute(select(ClientMeasurement, Trial.index, Participant.public_id, Participant.label)
+                     .join(Trial, Trial.id == ClientMeasurement.trial_id)
+                     .join(Participant, Participant.id == Trial.participant_id)
+                     .where(Participant.study_id == study.id).order_by(Trial.id)).all()
+    out = []
+    for c, index, public_id, label in rows:
+        reasons, excluded = [], False
+        if c.fps_median is not None and c.fps_median < min_fps:
+            reasons.append(f"frame rate {c.fps_median:.0f}/s (median) below {min_fps:g}")
+            excluded |= rules.min_fps is not None
+        lost = max(c.blur_s, c.hidden_s)
+        if lost > max_blur:
+            reasons.append(f"out of focus or hidden for {lost:.1f} s")
+            excluded |= rules.max_blur_s is not None
+        if reasons:
+            out.append(ClientFlagRow(public_id=public_id, label=label, trial_id=c.trial_id, trial_index=index,
+                                     fps_median=c.fps_median, fps_p5=c.fps_p5, blur_s=c.blur_s,
+                                     hidden_s=c.hidden_s, reasons=reasons, excluded=excluded))
+    return out
 
 
 def _status(step: str, opened: bool, live_state: str | None) -> str:
@@ -77,6 +116,8 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
         participants = [
             ParticipantRow(
                 public_id=pp.public_id, label=pp.label, external_id=pp.external_id, simulated=pp.simulated,
+                pilot=people[pp.participant_id].pilot, withdrawn=people[pp.participant_id].withdrawn_at is not None,
+                data_deleted=people[pp.participant_id].data_deleted_at is not None,
                 status=_status(pp.step, pp.last_seen_at is not None, live.get(pp.participant_id)), step=pp.step,
                 trial_index=pp.current_trial_index, trials_total=pp.trials_total, trials_ended=pp.trials_ended,
                 responses=pp.responses, live=pp.participant_id in live,
@@ -92,7 +133,13 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
             select(Event).join(Participant).where(Participant.study_id == study.id, Event.kind == "screened_out"))}
         for p in people.values():
             reason = None
-            if p.step == flow.DECLINED:
+            if p.data_deleted_at is not None:
+                reason = "data deleted (see the deletions audit)"
+            elif p.withdrawn_at is not None:
+                reason = "withdrew (data kept, flagged; never exported)"
+            elif p.pilot:
+                reason = "the experimenter's pilot"
+            elif p.step == flow.DECLINED:
                 reason = "declined consent"
             elif p.step == flow.SCREENED_OUT:
                 reason = f"screened out after the demographics: {screened.get(p.id) or 'not eligible'}"
@@ -114,4 +161,8 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
         return DashboardOut(study=study_out(s, study, request, live_participant_ids(request)),
                             participants=participants, conditions=conditions, balance=_balance(conditions),
                             exclusions=exclusions,
-                            screened_out=sum(p.step == flow.SCREENED_OUT for p in people.values()))
+                            screened_out=sum(p.step == flow.SCREENED_OUT for p in people.values()),
+                            quota=QuotaOut(completed=rights.completed_count(s, study),
+                                           max_completed=protocol.recruitment.max_completed,
+                                           full=rights.study_full(s, study)),
+                            client_flags=client_flags(s, study, protocol))

@@ -133,6 +133,9 @@ class ParticipantRow(BaseModel):
     label: str | None
     external_id: str | None
     simulated: bool
+    pilot: bool = Field(False, description="the experimenter's own preview run (never analysed)")
+    withdrawn: bool = Field(False, description="withdrew (data flagged, or deleted: see data_deleted)")
+    data_deleted: bool = Field(False, description="the participant's data were deleted (deletions audit)")
     status: str = Field(description="driving now / answering / ... / completed / declined / screened out")
     step: str
     trial_index: int
@@ -186,6 +189,47 @@ class DashboardOut(BaseModel):
     exclusions: list[ExclusionRow]
     screened_out: int = Field(description="participants screened out by the protocol's [eligibility] "
                               "after the demographics (they never drive)")
+    quota: QuotaOut
+    client_flags: list[ClientFlagRow] = Field(description="trials whose page drew slowly or lost focus")
+
+
+class QuotaOut(BaseModel):
+    completed: int = Field(description="real participants who completed (no bots, pilots, withdrawn or deleted)")
+    max_completed: int | None = Field(description="the protocol's recruitment.max_completed (null: no quota)")
+    full: bool = Field(description="the quota is reached: the study link admits no new participant")
+
+
+class ClientFlagRow(BaseModel):
+    public_id: str
+    label: str | None
+    trial_id: int
+    trial_index: int
+    fps_median: float | None
+    fps_p5: float | None
+    blur_s: float
+    hidden_s: float
+    reasons: list[str]
+    excluded: bool = Field(description="the protocol's [exclusions] min_fps / max_blur_s exclude the trial")
+
+
+class DeleteIn(_In):
+    reason: str = Field(min_length=1, max_length=500, description="why the data are deleted (kept in the audit)")
+
+
+class DeletionOut(BaseModel):
+    id: int
+    at: datetime
+    study_id: int
+    participant_public_id: str
+    kind: Literal["withdrawal", "experimenter"]
+    actor: str = Field(description="the admin's user name, or 'participant' for a withdrawal")
+    reason: str
+    trials_deleted: int
+
+
+class PilotOut(BaseModel):
+    public_id: str
+    url: str = Field(description="the pilot participant's page (/p/{token}); open it to take the study")
 
 
 # --- live -------------------------------------------------------------------------------------------
@@ -275,3 +319,6 @@ class TrialDetailOut(BaseModel):
     config: ReplayConfig
     events: list[dict]
     ticks: dict[str, list] = Field(description="one array per column of the stored ticks, in tick order")
+
+
+DashboardOut.model_rebuild()  # its quota and client_flags shapes are defined below it
