@@ -118,6 +118,8 @@ class ParticipantState(BaseModel):
     demographics: DemographicsOptions | None = None
     completion: CompletionOut | None = None
     preview: PreviewOut | None = None
+    on_withdraw: Literal["delete", "flag"] = Field(
+        "delete", description="what withdrawing does to the participant's data (the protocol's rights.on_withdraw)")
 
 
 class ErrorDetail(BaseModel):

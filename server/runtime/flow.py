@@ -226,6 +226,7 @@ def state(p: Participant, render_markdown) -> dict:
         "analysed_done": analysed_done,
         "analysed_total": len(sched) - practice_n,
         "text_html": None, "questions": None, "demographics": None, "completion": None, "preview": None,
+        "on_withdraw": proto.rights.on_withdraw,
     }
     texts = {CONSENT: "consent", INSTRUCTIONS: "instructions", DEBRIEF: "debrief", SCREENED_OUT: "screened_out"}
     if p.step in texts:

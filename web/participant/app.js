@@ -12,7 +12,9 @@ import {
   instructionsView,
   messageView,
   questionsView,
+  withdrawView,
 } from "./views.js";
+import { touchOnly } from "./measure.js";
 
 const TRIAL_SETTLE_TRIES = 10; // after a drive, wait for the server to move on from `trial`
 const TRIAL_SETTLE_DELAY_MS = 500;
@@ -20,6 +22,8 @@ const TRIAL_SETTLE_DELAY_MS = 500;
 const mainEl = document.getElementById("app");
 const progressEl = document.getElementById("progress");
 const netEl = document.getElementById("net-status");
+const withdrawEl = document.getElementById("withdraw-link");
+const LEFT_STEPS = new Set(["withdrawn", "removed"]); // no way back: the link is gone
 
 /** The token is the last non-empty segment of /p/{token}. */
 function tokenFromPath(pathname) {
@@ -106,11 +110,15 @@ function showMessage(kind, detail) {
   show(`message:${kind}`, messageView(kind, detail), "");
 }
 
+let lastState = null;
+
 function render(state, { force = false } = {}) {
+  lastState = state;
+  withdrawEl.hidden = LEFT_STEPS.has(state.step);
   const key = `${state.step}:${state.trial_index ?? ""}`;
   // A running drive stays as it is when the same state comes again (it holds the WebSocket).
   if (!force && current?.key === key && state.step === "trial") return;
-  const ctx = { submit, store, driveLabel: driveLabel(state) };
+  const ctx = { submit, store, driveLabel: driveLabel(state), touchOnly: touchOnly() };
   let view;
   switch (state.step) {
     case "consent":
@@ -134,6 +142,10 @@ function render(state, { force = false } = {}) {
       break;
     case "declined":
       showMessage("declined");
+      return;
+    case "withdrawn":
+    case "removed":
+      showMessage(state.step);
       return;
     default:
       showMessage("error");
@@ -221,6 +233,18 @@ async function submit(action, body) {
   }
   render(state, { force: true });
 }
+
+// --- withdrawal: the link on every page, then a confirm page ---
+
+function showWithdraw(event) {
+  event?.preventDefault();
+  if (!lastState || LEFT_STEPS.has(lastState.step)) return;
+  // leaving a drive closes its socket: the server pauses the drive until the answer
+  const view = withdrawView(lastState, { submit, cancel: () => loadState({ force: true }) });
+  show("withdraw", view, "Withdraw");
+}
+
+withdrawEl.addEventListener("click", showWithdraw);
 
 // --- start ---
 

@@ -4,6 +4,7 @@
 import { FrameBuffer, RoadView } from "/web/common/road.js";
 import { h } from "./dom.js";
 import { KeySender, arrowOf } from "./keys.js";
+import { ClientMeter, PING_EVERY_MS } from "./measure.js";
 
 const RECONNECT_DELAYS_MS = [500, 1000, 2000, 4000, 5000];
 const SILENCE_TIMEOUT_MS = 5000; // no message for this long on an open socket: treat it as dead
@@ -57,6 +58,7 @@ class DriveSession {
     this.timers = {};
     this.countdownTick = null;
     this.hud = { distance: null, speed: null };
+    this.meter = new ClientMeter();
 
     this._build(title);
     this.view = new RoadView(this.canvas, null);
@@ -165,6 +167,7 @@ class DriveSession {
   _render = (now) => {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
     this.raf = requestAnimationFrame(this._render);
+    this.meter.frame(now);
     const { frameA, frameB, alpha } = this.buffer.sample(now);
     const frame = this.view.draw(frameA, frameB, alpha, { nowMs: now });
     this._updateHud(frame);
@@ -189,6 +192,7 @@ class DriveSession {
       const key = arrowOf(e);
       if (!key || e.altKey || e.ctrlKey || e.metaKey) return;
       e.preventDefault(); // the page must not scroll
+      this.meter.key();
       this.keys.set(key, true); // a held key's repeats change nothing and send nothing
     };
     this.onKeyUp = (e) => {
@@ -300,6 +304,9 @@ class DriveSession {
       case "trial_end":
         this._finish(msg.outcome, msg.next_step);
         break;
+      case "pong":
+        this.meter.pong(msg.id);
+        break;
       case "error":
         // The close that follows decides what to do; keep the reason for debugging.
         console.warn("server error message", msg.code, msg.message);
@@ -337,6 +344,9 @@ class DriveSession {
       this._hideBanner();
     }
     this.callbacks.onHello?.(hello);
+    clearInterval(this.pingTimer);
+    this._send(this.meter.ping()); // the round trip to the server, measured all through the drive
+    this.pingTimer = setInterval(() => this._send(this.meter.ping()), PING_EVERY_MS);
     this.keys.resync(); // the server may still think a key is held from before the drop
   }
 
@@ -401,6 +411,10 @@ class DriveSession {
         this.stopped = true;
         this.callbacks.onEnd?.("finished");
         return;
+      case 4411: // withdrawn (in another tab) or the data deleted: the state says which
+        this.stopped = true;
+        this.callbacks.onStateNeeded?.();
+        return;
       case 4404:
         this.stopped = true;
         this.callbacks.onEnd?.("invalid");
@@ -434,6 +448,8 @@ class DriveSession {
     if (this.over) return;
     this.over = true;
     this.hello = null; // nothing more is sent on this socket
+    clearInterval(this.pingTimer);
+    this.meter.send(this.token, this.trialIndex);
     clearTimeout(this.timers.watchdog);
     this.keys.destroy();
     this._hideCountdown();
@@ -450,6 +466,8 @@ class DriveSession {
     if (this.destroyed) return;
     this.destroyed = true;
     cancelAnimationFrame(this.raf);
+    clearInterval(this.pingTimer);
+    this.meter.destroy();
     for (const t of Object.values(this.timers)) clearTimeout(t);
     window.removeEventListener("keydown", this.onKeyDown, true);
     window.removeEventListener("keyup", this.onKeyUp, true);

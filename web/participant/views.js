@@ -53,6 +53,15 @@ function errorText(err) {
 
 export function consentView(state, ctx) {
   const [text, heading] = serverText(state.text_html, "Consent");
+  // told before consenting: the drives are steered with the arrow keys
+  const keyboardNotice = ctx.touchOnly
+    ? h(
+        "p",
+        { class: "notice notice-warn", id: "keyboard-notice", role: "note" },
+        "This study needs a keyboard: you drive with the arrow keys. This device seems to have only a touch "
+          + "screen. Please open the link on a computer with a keyboard.",
+      )
+    : null;
   const error = h("p", { class: "form-error", id: "consent-error", role: "alert" });
   const agree = h("button", { type: "button", class: "button primary", id: "consent-agree" }, "I agree");
   const decline = h("button", { type: "button", class: "button secondary", id: "consent-decline" }, "I do not agree");
@@ -97,7 +106,44 @@ export function consentView(state, ctx) {
   });
   confirmYes.addEventListener("click", () => send(false, confirmYes));
 
-  return { el: page(text, actions, confirm, error), focusTarget: heading };
+  return { el: page(keyboardNotice, text, actions, confirm, error), focusTarget: heading };
+}
+
+// --- withdrawal ---
+
+/** The confirm page of the "Withdraw from the study" link; `ctx.cancel()` goes back to the step. */
+export function withdrawView(state, ctx) {
+  const heading = h("h1", { tabindex: "-1" }, "Withdraw from the study");
+  const what =
+    state.on_withdraw === "flag"
+      ? "What you have done so far is kept in the study's records, marked as withdrawn, and is never analysed or "
+        + "shared."
+      : "Everything you have answered and driven so far is deleted.";
+  const error = h("p", { class: "form-error", id: "withdraw-error", role: "alert" });
+  const yes = h("button", { type: "button", class: "button danger", id: "withdraw-confirm" }, "Yes, withdraw");
+  const no = h("button", { type: "button", class: "button secondary", id: "withdraw-cancel" }, "No, go back");
+  yes.addEventListener("click", async () => {
+    error.textContent = "";
+    no.disabled = true;
+    setBusy(yes, true, "Please wait…");
+    try {
+      await ctx.submit("withdraw", { confirm: true });
+    } catch (err) {
+      error.textContent = errorText(err);
+      no.disabled = false;
+      setBusy(yes, false);
+    }
+  });
+  no.addEventListener("click", () => ctx.cancel());
+  const el = namedPage(
+    "withdraw-page",
+    heading,
+    h("p", { class: "lead", id: "withdraw-text" }, "You can stop taking part at any time, without giving a reason. ", what),
+    h("p", {}, "If a drive is running, it stops now. You cannot take part again with this link."),
+    h("div", { class: "actions" }, yes, no),
+    error,
+  );
+  return { el, focusTarget: heading };
 }
 
 // --- demographics ---
@@ -500,6 +546,16 @@ export const MESSAGES = {
     text: "You have chosen not to take part in this study. Thank you for your time. You can close this page now.",
   },
   finished: { title: "Thank you!", text: "You have already finished this study. Thank you!" },
+  withdrawn: {
+    title: "You have withdrawn from the study",
+    text: "Thank you for your time. You have withdrawn from this study; nothing more is asked of you. You can close "
+      + "this page now.",
+  },
+  removed: {
+    title: "Your participation has ended",
+    text: "Thank you for your time. The study's experimenter has removed your data from this study; nothing more is "
+      + "asked of you. You can close this page now.",
+  },
   invalid: { title: "This link is not valid", text: "This link is not valid. Please check the link you were given." },
   error: {
     title: "Something went wrong",

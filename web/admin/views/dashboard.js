@@ -1,6 +1,8 @@
-// The study's dashboard: participants and their progress, trials per condition, exclusions.
+// The study's dashboard: participants and their progress, trials per condition, exclusions, the
+// quota, the trials the participant's page flagged, deleting a participant's data (with the audit)
+// and the experimenter's own pilot run.
 
-import { get } from "../api.js";
+import { get, post } from "../api.js";
 import { ago, badge, errorBox, fill, h, num, poll, shortId, table, th, when } from "../dom.js";
 
 const REFRESH_MS = 5000;
@@ -11,6 +13,8 @@ const STATUS_KIND = {
   completed: "ok",
   "declined consent": "bad",
   "screened out": "warn",
+  withdrawn: "bad",
+  "data deleted": "bad",
   "link not opened": "",
 };
 
@@ -24,14 +28,15 @@ function progress(p) {
   return [bar, `${p.trials_ended}/${p.trials_total}`];
 }
 
-function participants(rows) {
+function participants(rows, onDelete) {
   return table(
-    ["Participant", "Label", "External id", "Status", "Trials", th("Answered", "num"), "Last activity", "Joined", "Completion code"],
+    ["Participant", "Label", "External id", "Status", "Trials", th("Answered", "num"), "Last activity", "Joined", "Completion code", ""],
     rows.map((p) =>
       h(
         "tr",
         { dataset: { participant: p.public_id } },
-        h("td", { class: "mono", title: p.public_id }, shortId(p.public_id), p.simulated ? [" ", badge("bot")] : null),
+        h("td", { class: "mono", title: p.public_id }, shortId(p.public_id), p.simulated ? [" ", badge("bot")] : null,
+          p.pilot ? [" ", badge("pilot")] : null),
         h("td", {}, p.label ?? "–"),
         h("td", { class: "mono" }, p.external_id ?? "–"),
         h("td", {}, badge(p.status, STATUS_KIND[p.status] ?? "info"),
@@ -41,6 +46,8 @@ function participants(rows) {
         h("td", { title: when(p.last_seen_at, true) }, ago(p.last_seen_at)),
         h("td", {}, when(p.created_at)),
         h("td", { class: "mono" }, p.completion_code ?? "–"),
+        h("td", {}, p.data_deleted ? "–" : h("button", { type: "button", class: "btn btn-small btn-danger delete-participant",
+          dataset: { participant: p.public_id }, onclick: () => onDelete(p) }, "Delete data")),
       ),
     ),
     { empty: "No participant yet. Share the study-wide link or create single-use links." },
@@ -120,24 +127,119 @@ function exclusions(rows) {
   );
 }
 
+function clientFlags(rows) {
+  return table(
+    ["Participant", "Label", "Trial", th("fps (median)", "num"), th("fps (5th pct.)", "num"), th("out of focus s", "num"),
+      th("hidden s", "num"), "Why", "Analysis"],
+    rows.map((f) =>
+      h(
+        "tr",
+        { dataset: { trial: String(f.trial_id) } },
+        h("td", { class: "mono", title: f.public_id }, shortId(f.public_id)),
+        h("td", {}, f.label ?? "–"),
+        h("td", {}, h("a", { href: `#/trials/${f.trial_id}` }, `#${f.trial_id}`, ` (index ${f.trial_index})`)),
+        h("td", { class: "num" }, num(f.fps_median, 0)),
+        h("td", { class: "num" }, num(f.fps_p5, 0)),
+        h("td", { class: "num" }, num(f.blur_s, 1)),
+        h("td", { class: "num" }, num(f.hidden_s, 1)),
+        h("td", { class: "wrap" }, f.reasons.join("; ")),
+        h("td", {}, f.excluded ? badge("excluded", "bad") : badge("kept", "info")),
+      ),
+    ),
+    { empty: "No trial flagged: every measured page drew smoothly and kept the focus." },
+  );
+}
+
+function deletions(rows) {
+  return table(
+    ["When", "Participant", "By", "Kind", th("Trials", "num"), "Reason"],
+    rows.map((d) =>
+      h(
+        "tr",
+        {},
+        h("td", {}, when(d.at, true)),
+        h("td", { class: "mono", title: d.participant_public_id }, shortId(d.participant_public_id)),
+        h("td", {}, d.actor),
+        h("td", {}, d.kind),
+        h("td", { class: "num" }, String(d.trials_deleted)),
+        h("td", { class: "wrap" }, d.reason),
+      ),
+    ),
+    { empty: "No data deleted." },
+  );
+}
+
 export function render(root, [id]) {
   const simulated = h("input", { type: "checkbox", id: "include-simulated" });
   const updated = h("span", { class: "updated" });
   const body = h("div", { id: "dashboard" }, h("p", { class: "muted" }, "Loading…"));
   let first = true;
+  // deleting a participant's data: a box outside the refreshed part, naming whose data and asking why
+  const reason = h("input", { type: "text", id: "delete-reason", maxlength: "500", required: true });
+  const deleteWho = h("span", { class: "mono", id: "delete-who" });
+  const deleteError = h("p", { class: "form-error", id: "delete-error", role: "alert" });
+  const deleteYes = h("button", { type: "button", class: "btn btn-danger", id: "delete-confirm" }, "Delete their data");
+  const deleteNo = h("button", { type: "button", class: "btn", id: "delete-cancel" }, "Cancel");
+  const deleteBox = h("div", { class: "confirm-box", id: "delete-box", hidden: true },
+    h("p", {}, "Delete every answer, drive and event of participant ", deleteWho,
+      "? This cannot be undone; the deletion is logged with your name and the reason."),
+    h("label", { for: "delete-reason" }, "Reason"), reason, h("div", { class: "actions" }, deleteYes, deleteNo), deleteError);
+  let deleting = null;
+  const onDelete = (p) => {
+    deleting = p.public_id;
+    deleteWho.textContent = `${shortId(p.public_id)}${p.label ? ` (${p.label})` : ""}`;
+    reason.value = "";
+    deleteError.textContent = "";
+    deleteBox.hidden = false;
+    reason.focus();
+  };
+  deleteNo.addEventListener("click", () => { deleteBox.hidden = true; });
+  deleteYes.addEventListener("click", async () => {
+    if (!reason.value.trim()) {
+      deleteError.textContent = "Please give the reason.";
+      return;
+    }
+    deleteYes.disabled = true;
+    try {
+      await post(`/api/admin/participants/${deleting}/delete`, { reason: reason.value.trim() });
+      deleteBox.hidden = true;
+      await load();
+    } catch (e) {
+      deleteError.textContent = e.message;
+    } finally {
+      deleteYes.disabled = false;
+    }
+  });
+  // the experimenter's own run: the participant's pages, stored flagged pilot
+  const pilotLink = h("span", { id: "pilot-out" });
+  const pilot = h("button", { type: "button", class: "btn", id: "start-pilot" }, "Take the study as a pilot");
+  pilot.addEventListener("click", async () => {
+    try {
+      const out = await post(`/api/admin/studies/${id}/pilot`);
+      fill(pilotLink, h("a", { href: out.url, target: "_blank", rel: "noopener", id: "pilot-link" }, "open your pilot run"),
+        " (flagged pilot, never analysed)");
+      window.open(out.url, "_blank", "noopener");
+    } catch (e) {
+      fill(pilotLink, e.message);
+    }
+  });
   root.append(
     h(
       "div",
       { class: "page-head" },
       h("h1", {}, "Dashboard"),
       updated,
-      h("div", { class: "actions" }, h("label", { class: "check" }, simulated, "count simulated participants' trials")),
+      h("div", { class: "actions" }, h("label", { class: "check" }, simulated, "count simulated participants' trials"),
+        pilot, pilotLink),
     ),
+    deleteBox,
     body,
   );
   async function load() {
     try {
       const d = await get(`/api/admin/studies/${id}/dashboard?include_simulated=${simulated.checked}`);
+      const audit = await get(`/api/admin/studies/${id}/deletions`);
+      const q = d.quota;
       const excludedPeople = new Set(d.exclusions.filter((x) => x.kind === "participant").map((x) => x.public_id));
       fill(body, 
         h(
@@ -145,6 +247,8 @@ export function render(root, [id]) {
           { class: "cards" },
           card(d.participants.length, "participants", "card-participants"),
           card(d.study.completed, "completed", "card-completed"),
+          card(q.max_completed != null ? `${q.completed} / ${q.max_completed}` : `${q.completed} / –`,
+            q.full ? "quota reached: the study link admits nobody new" : "completed / quota", "card-quota"),
           card(d.participants.filter((p) => p.live).length, "driving now", "card-live"),
           card(d.balance.analysed_trials, "analysed trials", "card-trials"),
           card(d.screened_out, "screened out (not eligible)", "card-screened-out"),
@@ -152,10 +256,14 @@ export function render(root, [id]) {
           card(d.exclusions.filter((x) => x.kind === "trial").length, "trials aborted", "card-aborted"),
         ),
         h("h2", {}, "Participants"),
-        participants(d.participants),
+        participants(d.participants, onDelete),
+        h("h2", {}, "Trials flagged by the participant's page"),
+        h("div", { id: "client-flags" }, clientFlags(d.client_flags)),
         h("div", { class: "cols" },
           h("section", {}, h("h2", {}, "Trials per condition"), conditions(d.conditions, d.balance)),
           h("section", {}, h("h2", {}, "Exclusions"), exclusions(d.exclusions))),
+        h("h2", {}, "Deleted data (audit)"),
+        h("div", { id: "deletions" }, deletions(audit)),
       );
       updated.textContent = `updated ${when(new Date().toISOString(), true)}, every ${REFRESH_MS / 1000} s`;
       first = false;
