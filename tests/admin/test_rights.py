@@ -8,21 +8,38 @@ the analysis like simulated data."""
 from __future__ import annotations
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from analysis.exclusions import apply_exclusions
 from analysis.load import load_export
+from server.api.app import create_app
+from server.auth import hash_password
 from server.db import queries
 from server.db.export import export
 from server.db.models import ClientMeasurement, Deletion, Event, Participant, Response, Study, Tick, Trial
+from server.settings import Settings
 from study_protocol import load_protocol
-from tests.admin.conftest import drive, reach_trial
+from tests.admin.conftest import PASSWORD, SECRET, USERNAME, AdminApp, drive, reach_trial
 
 CLIENT = {"user_agent": "Mozilla/5.0 test", "viewport_w": 1280, "viewport_h": 720, "device_pixel_ratio": 2.0,
           "tz_offset_min": -60, "keyboard_used": True, "touch_only": False, "frames": 600, "fps_median": 60.0,
           "fps_p5": 48.5, "frame_gaps": 1, "max_frame_gap_ms": 140.0, "rtt_median_ms": 3.2, "rtt_max_ms": 9.0,
           "rtt_samples": 5, "blur_count": 1, "blur_s": 0.5, "hidden_s": 0.0,
           "focus_events": [{"kind": "blur", "t_s": 3.0}, {"kind": "focus", "t_s": 3.5}]}
+
+
+@pytest.fixture(scope="module")
+def logged_in(tmp_path_factory):
+    """One app and logged-in client for the module (each test makes studies of its own): the app's
+    start-up costs seconds, the tests milliseconds."""
+    url = f"sqlite:///{tmp_path_factory.mktemp('rights') / 'study.sqlite'}"
+    app = create_app(Settings(db_url=url, pool_size=0, secret_key=SECRET), world="kinematic", announce=lambda _: None)
+    with TestClient(app) as client:
+        with app.state.db.session() as s:
+            queries.create_admin(s, USERNAME, hash_password(PASSWORD))
+        admin = AdminApp(app, client, app.state.db, [])
+        yield admin, {"X-CSRF-Token": admin.login()}
 
 
 def _study(app, practice_trials: int = 1, **updates) -> tuple[int, str]:
@@ -248,10 +265,10 @@ def load_export_protocol(study_id: int, app):
 def test_the_pilot_takes_the_participant_pages_and_is_left_out_like_simulated_data(logged_in, tmp_path):
     app, csrf = logged_in
     client = app.client
-    study_id = app.default_study_id()
+    study_id, _ = _study(app)
     with app.db.session() as s:
         queries.set_study_status(s, s.get(Study, study_id), "paused")  # a pilot before the study opens
-    assert client.post(f"/api/admin/studies/{study_id}/pilot").status_code == 403
+    assert client.post(f"/api/admin/studies/{study_id}/pilot", headers={"X-CSRF-Token": "forged"}).status_code == 403
     r = client.post(f"/api/admin/studies/{study_id}/pilot", headers=csrf)
     assert r.status_code == 201
     url = r.json()["url"]
