@@ -159,14 +159,14 @@ def set_study_status(s: Session, study: Study, status: str) -> Study:
 
 # --- participants ------------------------------------------------------------------------------
 def create_participant(s: Session, study: Study, *, label: str | None = None, external_id: str | None = None,
-                       simulated: bool = False) -> Participant:
-    """A new participant with a fresh public id and access token."""
+                       simulated: bool = False, pilot: bool = False) -> Participant:
+    """A new participant with a fresh public id and access token (`pilot`: the experimenter's preview)."""
     if external_id is not None:
         if not external_id:
             raise ValueError("external id is empty")
         if participant_by_external_id(s, study, external_id) is not None:
             raise DuplicateParticipant(f"external id {external_id!r} already joined study {study.id}")
-    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated))
+    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated), pilot=bool(pilot))
     s.add(p)
     s.flush()
     return p
@@ -486,12 +486,12 @@ def condition_counts(s: Session, study: Study, *, include_practice: bool = False
                                                                              "aborted")),
                 func.sum(case((Trial.collision_cause.in_(("robot", "both")), 1), else_=0)),
                 func.sum(case((Trial.collision_cause == "human", 1), else_=0)))
-         .join(Participant).where(Participant.study_id == study.id)
+         .join(Participant).where(Participant.study_id == study.id, Participant.withdrawn_at.is_(None))
          .group_by(Trial.road_length_m, Trial.alpha))
     if not include_practice:
         q = q.where(Trial.practice.is_(False))
-    if not include_simulated:
-        q = q.where(Participant.simulated.is_(False))
+    if not include_simulated:  # the experimenter's pilots are counted with the bots
+        q = q.where(Participant.simulated.is_(False), Participant.pilot.is_(False))
     found = {(r[0], r[1]): r[2:] for r in s.execute(q)}
     out = []
     for cond in get_protocol(study).conditions.all():
