@@ -91,7 +91,8 @@ def apply_exclusions(data: ExportData, protocol: Protocol, *, include_simulated:
         ("no_driving_licence", "participants without a driving licence", known & ~licence, need_licence),
         ("simulated", "simulated participants and trials",
          sim_participant | trials["simulated"].astype(bool), not include_sim),
-        ("pilot", "the experimenter's pilots", pilot, not include_sim),
+        # listed only where the data has pilots: an export from before pilots existed reads as it did
+        ("pilot", "the experimenter's pilots", pilot, not include_sim and bool(pilot.any())),
         ("aborted", "aborted trials and trials that never ended",
          (trials["outcome"] == "aborted") | trials["outcome"].isna(), True),
         ("low_fps", f"trials whose page drew fewer than {rules_.min_fps:g} frames per second (median)"

@@ -263,6 +263,7 @@ KEYS: dict[str, Keys] = {
                                       ("trial_id", "trials"))),
     "ticks": Keys(("trial_id", "tick"), (("participant_id", "participants"), ("trial_id", "trials"))),
     "events": Keys((), (("study_id", "studies"), ("participant_id", "participants"))),
+    "client": Keys(("trial_id",), (("participant_id", "participants"), ("trial_id", "trials"))),
 }
 
 _KIND_TEXT = {"integer": "integer", "float": "float", "boolean": "True/False", "string": "text",
@@ -654,6 +655,8 @@ _TABLE_TEXT = {
     "responses": "one row per answered trial: the two questions' answers",
     "ticks": "one row per simulation step (0.2 s) of every trial: both cars' states, actions, rewards",
     "events": "connects, disconnects, resumes, aborts and the like, with their times",
+    "client": "one row per trial a browser page drove: the device and how the page ran (frame rate, round "
+              "trip, focus)",
 }
 assert set(_TABLE_TEXT) == set(TABLES) == set(KEYS)
 

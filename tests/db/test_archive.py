@@ -105,7 +105,8 @@ def test_the_package_validates_and_describes_every_column(archived):
             assert f["description"] and f["type"] in ("integer", "number", "boolean", "string", "datetime")
             assert f"| `{f['name']}` |" in codebook.split(f"## `{name}.csv`")[1].split("\n## ")[0]
         columns |= set(header)
-        assert sum(1 for _ in (root / resource["path"]).open()) > 1 or name == "events"  # data, not headers only
+        # data, not headers only (client.csv: measured by browser pages only, and this study is simulated)
+        assert sum(1 for _ in (root / resource["path"]).open()) > 1 or name in ("events", "client")
     assert set(measured) == columns and all(v["description"] for v in measured.values())
     schema = {n: r["schema"] for n, r in tables.items()}
     assert schema["ticks"]["primaryKey"] == ["trial_id", "tick"] and schema["trials"]["primaryKey"] == ["trial_id"]
