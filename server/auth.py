@@ -120,7 +120,8 @@ def csrf_matches(session: AdminSession, header_value: str | None) -> bool:
 class LoginLimiter:
     """Failed logins per key (``user:NAME``, ``ip:ADDR``) in a sliding window; thread-safe.
 
-    Kept in memory: each server node counts its own attempts (a restart forgets them).
+    Kept in memory, for one SQLite node (a restart forgets them); nodes sharing a PostgreSQL count in
+    the database instead (server/api/admin/limits.py, `DbLoginLimiter`).
     """
 
     def __init__(self, max_failures: int = LOGIN_MAX_FAILURES, window_s: float = LOGIN_WINDOW_S,

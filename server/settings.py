@@ -13,16 +13,22 @@ Fields:
 - ``forwarded_allow_ips``: comma-separated addresses of reverse proxies whose ``X-Forwarded-For`` /
   ``X-Forwarded-Proto`` headers are believed (``MERGE_STUDY_FORWARDED_ALLOW_IPS``, ``serve
   --forwarded-allow-ips``); default '' = none: the address a request came from is the client's.
+- ``node_id``: this server node's id on the database (``MERGE_STUDY_NODE_ID``); '' = generated once
+  per process (host, pid and a random part). Several nodes may share one PostgreSQL (docs/deploy.md).
+- ``heartbeat_s``, ``node_expiry_s``: how often a node stamps its row of ``nodes``, and how long
+  without a stamp before the other nodes store its open trials as aborted (2 s and 10 s).
 - ``api_docs``: who gets ``/docs``, ``/redoc`` and ``/openapi.json``: ``admin`` (default: logged-in
   experimenters), ``public`` (anyone: for development) or ``off``.
 
-``Settings()`` reads the environment when it is called, never at import time.
+``Settings()`` reads the environment when it is called, never at import time. On PostgreSQL (the
+database several nodes share) ``secret_key`` must be given: ``require_shared_secret()`` says so.
 """
 
 from __future__ import annotations
 
 import os
 import secrets
+import socket
 from pathlib import Path
 from typing import Literal
 
@@ -32,6 +38,13 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 DATA_DIR_NAME = "data"
 DB_FILE_NAME = "merge-study.sqlite"
 SECRET_FILE_NAME = "secret.key"
+
+
+_PROCESS_NODE_ID: str | None = None
+
+
+class MissingSecretKey(RuntimeError):
+    """The database is PostgreSQL and no MERGE_STUDY_SECRET_KEY is set."""
 
 
 def data_dir() -> Path:
@@ -54,6 +67,18 @@ class Settings(BaseSettings):
     public_url: str = ""
     forwarded_allow_ips: str = Field("", description="proxies whose X-Forwarded-* headers are believed")
     api_docs: Literal["admin", "public", "off"] = "admin"
+    node_id: str = Field("", max_length=64, pattern=r"^[A-Za-z0-9_.:-]*$")
+    heartbeat_s: float = Field(2.0, gt=0, le=60, description="period of the node's heartbeat [s]")
+    node_expiry_s: float = Field(10.0, gt=0, le=600, description="a node without a heartbeat for this long "
+                                                                  "is dead [s]")
+
+    @field_validator("node_expiry_s")
+    @classmethod
+    def _expiry_after_heartbeats(cls, value: float, info) -> float:
+        beat = info.data.get("heartbeat_s")
+        if beat is not None and value < 2 * beat:
+            raise ValueError(f"node_expiry_s must be at least two heartbeats ({2 * beat:g} s)")
+        return value
 
     @field_validator("db_url")
     @classmethod
@@ -61,6 +86,23 @@ class Settings(BaseSettings):
         from server.db.engine import normalise_url
 
         return normalise_url(value)
+
+    def resolved_node_id(self) -> str:
+        """``node_id``, or one generated for this process (the same on every call)."""
+        global _PROCESS_NODE_ID
+        if self.node_id:
+            return self.node_id
+        if _PROCESS_NODE_ID is None:
+            host = "".join(c if c.isalnum() or c in "-." else "-" for c in socket.gethostname())[:32]
+            _PROCESS_NODE_ID = f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
+        return _PROCESS_NODE_ID
+
+    def require_shared_secret(self) -> None:
+        """Several nodes on one PostgreSQL must sign cookies with one key: a per-node file would make
+        every node refuse the others' admin sessions. Raises `MissingSecretKey` (one line) without it."""
+        if not self.secret_key and self.db_url.startswith("postgresql"):
+            raise MissingSecretKey("a PostgreSQL database is shared by server nodes, so set MERGE_STUDY_SECRET_KEY "
+                                   "(the same long random value on every node)")
 
     def resolved_secret_key(self) -> str:
         """``secret_key``, or the one kept in ``data/secret.key`` (generated on first use, mode 0600)."""

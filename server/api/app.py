@@ -17,7 +17,8 @@ from server.api import admin, api_docs, driving, participant
 from server.api.guards import MAX_BODY_BYTES, BodyLimit, SecurityHeaders
 from server.db import Database, queries
 from server.db.models import Study
-from server.runtime import flow
+from server.runtime import flow, nodes
+from server.runtime.bus import NodeBus
 from server.runtime.pool import WorkerPool
 from server.runtime.sessions import SessionManager
 from server.settings import Settings
@@ -37,37 +38,59 @@ def ensure_default_study(db: Database) -> list[Study]:
         return list(studies)
 
 
-def _recover(db: Database) -> int:
-    """Start-up recovery, one transaction: open trials stored aborted, stuck participants moved on."""
+def _recover(db: Database, node_id: str | None = None, expiry_s: float | None = None) -> int:
+    """Start-up recovery, one transaction: open trials stored aborted, stuck participants moved on
+    (with ``node_id``: only the trials no live node runs, see `flow.abandon_open_trials`)."""
     with db.session() as s:
-        return flow.abandon_open_trials(s)
+        return flow.abandon_open_trials(s, node_id=node_id, expiry_s=expiry_s)
 
 
 def create_app(settings: Settings | None = None, *, world: str = "sumo", announce=print) -> FastAPI:
     settings = settings or Settings()
+    settings.require_shared_secret()  # several nodes on PostgreSQL: one key for all (MissingSecretKey)
+    node_id = settings.resolved_node_id()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         db = Database(settings.db_url)
+        # several nodes may share a PostgreSQL database; a SQLite file is one node's (docs/deploy.md)
+        shared = db.backend == "postgresql"
         await asyncio.to_thread(db.upgrade)
         studies = await asyncio.to_thread(ensure_default_study, db)
         await asyncio.to_thread(admin.first_run_hint, db)
-        abandoned = await asyncio.to_thread(_recover, db)
+        if shared:
+            await asyncio.to_thread(nodes.register, db, node_id)
+            abandoned = await asyncio.to_thread(_recover, db, node_id, settings.node_expiry_s)
+        else:
+            abandoned = await asyncio.to_thread(_recover, db)
         if abandoned:
             log.warning("%d participant(s) left in a trial by an earlier run were moved on (open trials "
                         "stored as aborted)", abandoned)
         pool = WorkerPool(settings.db_url, size=settings.pool_size)
         await pool.start()
-        app.state.db, app.state.pool = db, pool
-        app.state.sessions = SessionManager(db, pool, world=world)
+        app.state.db, app.state.pool, app.state.node_id = db, pool, node_id
+        sessions = SessionManager(db, pool, world=world, node_id=node_id, shared=shared,
+                                  expiry_s=settings.node_expiry_s)
+        app.state.sessions = sessions
+        heartbeat = None
+        if shared:
+            sessions.bus = NodeBus(settings.db_url, node_id, sessions.on_bus_message)
+            await sessions.bus.start()
+            heartbeat = nodes.Heartbeat(db, node_id, period_s=settings.heartbeat_s, expiry_s=settings.node_expiry_s,
+                                        live_trials=lambda: sessions.live.values())
+            heartbeat.start()
         base = settings.public_url.rstrip("/") or f"http://{settings.host}:{settings.port}"
         for study in studies:
             announce(f"Study {study.id} ({study.name}) is open. Participant link: {base}/join/{study.study_link_token}")
         try:
             yield
         finally:
-            await app.state.sessions.close()
+            await sessions.close()
             await pool.close()
+            if heartbeat is not None:
+                await heartbeat.close()
+            if sessions.bus is not None:
+                await sessions.bus.close()
             db.dispose()
 
     app = FastAPI(title="Merge Study", version="0.1.0", lifespan=lifespan,
@@ -97,7 +120,8 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
     @app.get("/healthz", tags=["ops"])
     def healthz(request: Request) -> dict:
         pool = request.app.state.pool
-        return {"ok": True, "live_trials": len(request.app.state.sessions.live), "idle_workers": pool.idle,
+        return {"ok": True, "node_id": request.app.state.node_id,
+                "live_trials": len(request.app.state.sessions.live), "idle_workers": pool.idle,
                 "workers": pool.running, "workers_spawned": pool.spawned}
 
     @app.get("/api/ops/timing", tags=["ops"])

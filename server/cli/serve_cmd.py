@@ -27,7 +27,7 @@ def serve(
 
     from server.api.app import create_app
     from server.db import DatabaseURLError
-    from server.settings import Settings
+    from server.settings import MissingSecretKey, Settings
 
     overrides = {k: v for k, v in {"host": host, "port": port, "db_url": db, "pool_size": pool_size,
                                      "forwarded_allow_ips": forwarded_allow_ips}.items()
@@ -42,6 +42,12 @@ def serve(
     if world not in ("sumo", "kinematic"):
         typer.echo("error: --world must be sumo or kinematic", err=True)
         raise typer.Exit(2)
+
+    try:
+        settings.require_shared_secret()
+    except MissingSecretKey as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
 
     def announce(line: str) -> None:
         typer.echo(line, err=False)

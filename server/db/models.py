@@ -190,6 +190,8 @@ class Trial(Base):
     duration_s: Mapped[float | None] = mapped_column(Double)
     started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    # the server node that runs the live trial (NULL: headless runs, and trials from before nodes)
+    node_id: Mapped[str | None] = mapped_column(String(64), index=True)
 
     participant: Mapped[Participant] = relationship(back_populates="trials")
     response: Mapped[Response | None] = relationship(back_populates="trial")
@@ -274,3 +276,50 @@ class AdminSession(Base):
     id: Mapped[str] = mapped_column(String(64), primary_key=True)  # random; carried in the signed cookie
     admin_id: Mapped[int] = mapped_column(ForeignKey("admins.id"), index=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Node(Base):
+    """A `merge-study serve` process on the database, alive while ``heartbeat_at`` is recent
+    (server/runtime/nodes.py): its open trials are recovered by another node once it has expired."""
+
+    __tablename__ = "nodes"
+
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class LoginAttempt(Base):
+    """An admin login attempt counted against a key (``user:NAME``, ``ip:ADDR``), shared by all nodes
+    (PostgreSQL; one SQLite node counts in memory). Deleted when it leaves the window or succeeds."""
+
+    __tablename__ = "login_attempts"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    key: Mapped[str] = mapped_column(String(200), index=True)
+    at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class LiveSession(Base):
+    """A trial running now on some node (PostgreSQL): what ``/api/admin/live`` lists for the other
+    nodes' drives, refreshed by the running node's heartbeat, deleted at the trial's end."""
+
+    __tablename__ = "live_sessions"
+
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), primary_key=True)
+    node_id: Mapped[str] = mapped_column(String(64), index=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id"))
+    public_id: Mapped[str] = mapped_column(String(32))
+    state: Mapped[str] = mapped_column(String(16))
+    connected: Mapped[bool] = mapped_column(Boolean)
+    spectators: Mapped[int] = mapped_column(Integer, default=0)
+    tick: Mapped[int | None] = mapped_column(Integer)
+    t_s: Mapped[float | None] = mapped_column(Double)
+    lateness_last_ms: Mapped[float | None] = mapped_column(Double)
+    lateness_mean_ms: Mapped[float | None] = mapped_column(Double)
+    lateness_max_ms: Mapped[float | None] = mapped_column(Double)
+    lateness_samples: Mapped[int] = mapped_column(Integer, default=0)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

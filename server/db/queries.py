@@ -247,8 +247,9 @@ def schedule_of(participant: Participant) -> list[TrialSpec]:
 
 # --- trials ------------------------------------------------------------------------------------
 def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planner_mode: str,
-                world: str, safety: str | None = None) -> Trial:
-    """The trial row of ``spec`` for this participant, created on the first call."""
+                world: str, safety: str | None = None, node_id: str | None = None) -> Trial:
+    """The trial row of ``spec`` for this participant, created on the first call (by ``node_id``,
+    the server node that runs it)."""
     if world not in WORLDS:
         raise ValueError(f"world {world!r} is not one of {', '.join(WORLDS)}")
     s.flush()  # the participant needs its id
@@ -262,7 +263,7 @@ def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planne
             road_length_m=float(spec.road_length_m), alpha=float(spec.alpha), seed=int(spec.seed),
             robot_colour=spec.robot_colour, human_lane=int(spec.human_lane), robot_lane=int(spec.robot_lane),
             human_speed_mps=float(spec.human_speed_mps), robot_speed_mps=float(spec.robot_speed_mps),
-            planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(),
+            planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(), node_id=node_id,
         ).on_conflict_do_nothing(index_elements=["participant_id", "index"])
     )
     return s.scalars(select(Trial).where(where)).one()

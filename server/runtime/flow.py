@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import secrets
 from dataclasses import dataclass
+from datetime import timedelta
 
 from sqlalchemy import func, or_, select
 from sqlalchemy.orm import Session, object_session
 
 from server.db import queries
-from server.db.models import Participant, Response, Trial, utcnow
+from server.db.models import Node, Participant, Response, Trial, utcnow
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
 
@@ -107,14 +108,16 @@ def current_spec(p: Participant) -> TrialSpec:
     return schedule(p)[p.current_trial_index]
 
 
-def begin_trial(s: Session, p: Participant, *, planner_mode: str, world: str, safety: str | None = None) -> Trial:
-    """The row of the participant's current trial, created on its first start."""
+def begin_trial(s: Session, p: Participant, *, planner_mode: str, world: str, safety: str | None = None,
+                node_id: str | None = None) -> Trial:
+    """The row of the participant's current trial, created on its first start (by ``node_id``)."""
     if p.step in FINISHED:
         raise FlowError(410, "finished", "this participant has finished the study", p.step)
     if p.step != TRIAL:
         raise FlowError(409, "wrong_step", f"not driving now: step is {p.step}", p.step)
     _touch(p)
-    return queries.start_trial(s, p, current_spec(p), planner_mode=planner_mode, world=world, safety=safety)
+    return queries.start_trial(s, p, current_spec(p), planner_mode=planner_mode, world=world, safety=safety,
+                               node_id=node_id)
 
 
 def end_trial(s: Session, trial_id: int, result=None, *, outcome: str | None = None,
@@ -188,12 +191,22 @@ def _completion_code(prefix: str = COMPLETED_PREFIX) -> str:
     return prefix + "".join(secrets.choice(alphabet) for _ in range(8))
 
 
-def abandon_open_trials(s: Session) -> int:
+def abandon_open_trials(s: Session, *, node_id: str | None = None, expiry_s: float | None = None) -> int:
     """After a server restart: trials that never ended are kept and marked aborted, and their
     participants moved on, as a dropped connection past the grace period would be; a participant
     whose current trial already has an outcome (stored by a run that died before moving the step)
-    is moved on too. Returns how many participants were repaired."""
-    open_trials = s.scalars(select(Trial).where(Trial.outcome.is_(None))).all()
+    is moved on too. Returns how many participants were repaired.
+
+    With ``node_id`` (several nodes on one PostgreSQL) only the open trials that no live node runs are
+    aborted: this node's own (from its previous run), those without a node, and those of nodes whose
+    heartbeat is older than ``expiry_s``; the other nodes' live drives are left alone. Without it
+    (one SQLite node) every open trial is."""
+    where = Trial.outcome.is_(None)
+    if node_id is not None:
+        where = where & or_(Trial.node_id.is_(None), Trial.node_id == node_id,
+                            Trial.node_id.not_in(live_node_ids(node_id, expiry_s or 0.0)))
+    # SKIP LOCKED (PostgreSQL): a trial another node's sweep is storing right now is left to it
+    open_trials = s.scalars(select(Trial).where(where).order_by(Trial.id).with_for_update(skip_locked=True)).all()
     for trial in open_trials:
         end_trial(s, trial.id, None, outcome="aborted", reason="server restarted during the trial")
     stuck = s.scalars(select(Trial).join(Participant, Participant.id == Trial.participant_id)
@@ -202,6 +215,25 @@ def abandon_open_trials(s: Session) -> int:
     for trial in stuck:
         trial_over(s, trial.participant, trial.index, trial.outcome)
     return len(open_trials) + len(stuck)
+
+
+def live_node_ids(exclude: str, expiry_s: float):
+    """The ids of the nodes (other than ``exclude``) whose heartbeat is younger than ``expiry_s``, as a
+    subquery: the clock is the database's own stamps, compared with this process's clock."""
+    fresh = utcnow() - timedelta(seconds=expiry_s)
+    return select(Node.id).where(Node.heartbeat_at >= fresh, Node.id != exclude).scalar_subquery()
+
+
+def abandon_dead_nodes_trials(s: Session, *, node_id: str, expiry_s: float) -> int:
+    """The periodic sweep of every node: open trials of nodes whose heartbeat has expired (killed, or
+    cut off from the database) are stored aborted and their participants moved on, so that they
+    continue on a live node from their next trial. Returns how many trials were stored."""
+    where = (Trial.outcome.is_(None) & Trial.node_id.is_not(None) & (Trial.node_id != node_id)
+             & Trial.node_id.not_in(live_node_ids(node_id, expiry_s)))
+    trials = s.scalars(select(Trial).where(where).order_by(Trial.id).with_for_update(skip_locked=True)).all()
+    for trial in trials:
+        end_trial(s, trial.id, None, outcome="aborted", reason=f"server node {trial.node_id} stopped")
+    return len(trials)
 
 
 # --- the state the page renders -----------------------------------------------------------------

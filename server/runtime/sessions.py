@@ -4,6 +4,13 @@ The server process never simulates: it starts a trial on a pooled worker, relays
 keys to it and its frames back, pauses the trial when the socket drops, resumes it when the
 participant comes back within the grace period, and otherwise lets the worker store it as aborted.
 One live socket per participant: a newer connection replaces an older one.
+
+Several nodes on one PostgreSQL (``shared``, server/runtime/nodes.py): each trial records the node
+that runs it, this node's drives are listed in ``live_sessions`` for the others, and spectators of
+other nodes are fed over the bus (server/runtime/bus.py): `remote_watchers` on the running side,
+`remote_spectators` on the watching side. A participant whose open trial belongs to a node that is
+alive is told to try again (close 1013); one whose node is dead has that trial stored aborted here and
+drives the next one.
 """
 
 from __future__ import annotations
@@ -13,11 +20,13 @@ import logging
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from datetime import timedelta
 
+from sqlalchemy import delete, select
 from starlette.websockets import WebSocket, WebSocketState
 
 from server.db import Database, queries
-from server.db.models import Participant, Trial
+from server.db.models import LiveSession, Node, Participant, Trial, utcnow
 from server.runtime import flow
 from server.runtime import messages as m
 from server.runtime.pool import WorkerHandle, WorkerPool
@@ -29,6 +38,7 @@ log = logging.getLogger("merge_study.sessions")
 
 CLOSE_REPLACED = 4000
 CLOSE_INTERNAL = 1011
+LIVE_ELSEWHERE = "live_elsewhere"  # FlowError code: the trial runs on another live node
 
 
 @dataclass
@@ -49,6 +59,7 @@ class LiveTrial:
     grace_task: asyncio.Task | None = None
     pump_task: asyncio.Task | None = None
     send_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    remote_watchers: dict = field(default_factory=dict)  # node id -> monotonic time its watch lapses
 
     def hello(self, resumed: bool) -> dict:
         p, s = self.protocol, self.spec
@@ -94,13 +105,19 @@ class TickTiming:
 
 
 class SessionManager:
-    def __init__(self, db: Database, pool: WorkerPool, *, world: str = "sumo"):
+    def __init__(self, db: Database, pool: WorkerPool, *, world: str = "sumo", node_id: str | None = None,
+                 shared: bool = False, expiry_s: float = 10.0):
         self.db = db
         self.pool = pool
         self.world = world
+        self.node_id = node_id
+        self.shared = shared  # several nodes on this database (PostgreSQL)
+        self.expiry_s = expiry_s
+        self.bus = None  # server/runtime/bus.NodeBus when shared
         self.live: dict[int, LiveTrial] = {}
         self._locks: dict[int, asyncio.Lock] = {}
         self.timing = TickTiming()
+        self.remote_spectators: dict[str, set[asyncio.Queue]] = {}  # public id -> queues of local sockets
 
     def _lock(self, participant_id: int) -> asyncio.Lock:
         return self._locks.setdefault(participant_id, asyncio.Lock())
@@ -113,15 +130,41 @@ class SessionManager:
                 raise flow.FlowError(404, "unknown_token", "unknown participant")
             protocol = flow.protocol_of(p)
             trial = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world,
-                                     safety=protocol.planner.safety)
-            if trial.outcome is None:
+                                     safety=protocol.planner.safety, node_id=self.node_id)
+            if trial.outcome is None and trial.node_id != self.node_id:
+                trial = self._take_over(s, p, trial, protocol)
+            if trial is not None and trial.outcome is None:
                 queries.log_event(s, p, "connect", trial=trial)
+                if self.shared:
+                    s.execute(delete(LiveSession).where(LiveSession.participant_id == p.id))
+                    s.add(LiveSession(participant_id=p.id, node_id=self.node_id, trial_id=trial.id,
+                                      public_id=p.public_id, state="countdown", connected=True, spectators=0,
+                                      lateness_samples=0, started_at=utcnow(), updated_at=utcnow()))
                 return p.id, p.public_id, trial.id, flow.current_spec(p), protocol
             # ended but the step did not move (a database from before end_trial): repair it, and
-            # commit the repair before refusing the socket
-            flow.trial_over(s, p, trial.index, trial.outcome)
+            # commit the repair (or a dead node's trial stored aborted) before refusing the socket
+            if trial is not None:
+                flow.trial_over(s, p, trial.index, trial.outcome)
             step = p.step
         raise flow.FlowError(409, "wrong_step", f"not driving now: step is {step}", step)
+
+    def _take_over(self, s, p: Participant, trial: Trial, protocol: Protocol) -> Trial | None:
+        """The participant's open trial was started by another node (or by none). If that node is alive
+        the drive is its: refuse (the page tries again; the proxy sends it there while the node lives).
+        If it is dead, store the trial aborted now, as the sweep would, and begin the next one here
+        (None: the participant has no trial left)."""
+        if trial.node_id is None or not self.shared:
+            trial.node_id = self.node_id  # an unclaimed open trial (from before nodes): this node runs it
+            return trial
+        alive = s.scalar(select(Node.id).where(Node.id == trial.node_id,
+                                               Node.heartbeat_at >= utcnow() - timedelta(seconds=self.expiry_s)))
+        if alive is not None:
+            raise flow.FlowError(409, LIVE_ELSEWHERE, "this drive is running on another server node: try again")
+        flow.end_trial(s, trial.id, None, outcome="aborted", reason=f"server node {trial.node_id} stopped")
+        if p.step != flow.TRIAL:
+            return None
+        return flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world,
+                                safety=protocol.planner.safety, node_id=self.node_id)
 
     def _event(self, participant_id: int, kind: str, detail: str = "", trial_id: int | None = None) -> None:
         with self.db.session() as s:
@@ -139,6 +182,9 @@ class SessionManager:
                 flow.end_trial(s, lt.trial_id, None, outcome="aborted", reason="the session worker stopped")
             else:
                 flow.trial_over(s, p, trial.index, trial.outcome)  # a no-op unless the step lags
+            if self.shared:
+                s.execute(delete(LiveSession).where(LiveSession.participant_id == lt.participant_id,
+                                                    LiveSession.trial_id == lt.trial_id))
             return p.step
 
     # --- the socket's side ------------------------------------------------------------------------
@@ -241,6 +287,9 @@ class SessionManager:
                 await _close(ws, CLOSE_INTERNAL, "internal error")
         for spectator in list(lt.spectators):
             await _close(spectator, 1000, "trial over")
+        for node in list(lt.remote_watchers):
+            await self.bus.send(node, {"kind": "end", "pid": lt.participant_public_id})
+        lt.remote_watchers.clear()
 
     async def _send(self, lt: LiveTrial, msg: dict) -> None:
         if lt.ws is not None:
@@ -248,6 +297,60 @@ class SessionManager:
         for spectator in list(lt.spectators):
             if not await _send(spectator, None, msg):
                 lt.spectators.discard(spectator)
+        if lt.remote_watchers:
+            now = time.monotonic()
+            for node, until in list(lt.remote_watchers.items()):
+                if until < now:  # its spectator left (no renewal): stop sending
+                    lt.remote_watchers.pop(node, None)
+                else:
+                    await self.bus.send(node, {"kind": "msg", "pid": lt.participant_public_id, "msg": msg})
+
+    # --- spectators on other nodes (the bus) --------------------------------------------------------
+    def find(self, public_id: str) -> LiveTrial | None:
+        for lt in self.live.values():
+            if lt.participant_public_id == public_id:
+                return lt
+        return None
+
+    async def on_bus_message(self, message: dict) -> None:
+        """A message of another node: a watch request for one of this node's drives, or what a drive
+        of another node sends to this node's spectators."""
+        kind, pid = message.get("kind"), str(message.get("pid", ""))
+        if kind == "watch":
+            await self._watch(pid, str(message.get("from", "")))
+            return
+        for queue in list(self.remote_spectators.get(pid, ())):
+            queue.put_nowait(message)
+
+    async def _watch(self, public_id: str, node: str) -> None:
+        lt = self.find(public_id)
+        if lt is None or lt.state == "ended":
+            await self.bus.send(node, {"kind": "not_live", "pid": public_id})
+            return
+        lapse = time.monotonic() + self.expiry_s
+        if node in lt.remote_watchers:  # a renewal
+            lt.remote_watchers[node] = lapse
+            return
+        first = [lt.hello(resumed=False)]
+        if lt.last_frame is not None:
+            first.append({"type": "frame", **lt.last_frame})
+        if lt.state == "paused":
+            first.append({"type": "paused", "reason": "connection lost", "grace_s": lt.protocol.trial.grace_period_s})
+        for msg in first:
+            await self.bus.send(node, {"kind": "msg", "pid": public_id, "msg": msg, "first": True})
+        lt.remote_watchers[node] = lapse
+
+    def subscribe(self, public_id: str) -> asyncio.Queue:
+        queue: asyncio.Queue = asyncio.Queue()
+        self.remote_spectators.setdefault(public_id, set()).add(queue)
+        return queue
+
+    def unsubscribe(self, public_id: str, queue: asyncio.Queue) -> None:
+        queues = self.remote_spectators.get(public_id)
+        if queues is not None:
+            queues.discard(queue)
+            if not queues:
+                self.remote_spectators.pop(public_id, None)
 
     async def close(self) -> None:
         for lt in list(self.live.values()):

@@ -15,6 +15,7 @@ from fastapi import APIRouter, FastAPI
 
 from server.api.admin import auth, dashboard, data, links, live, pages, studies, trials
 from server.api.admin.context import AdminContext
+from server.api.admin.limits import DbLoginLimiter
 from server.db import Database, queries
 from server.db.engine import command_url
 from server.settings import Settings
@@ -32,7 +33,10 @@ router.include_router(live.socket_router)
 
 
 def install(app: FastAPI, settings: Settings) -> None:
-    app.state.admin = AdminContext(settings)
+    if settings.db_url.startswith("postgresql"):  # nodes share the database: the login limit lives in it
+        app.state.admin = AdminContext(settings, limiter=DbLoginLimiter(lambda: app.state.db))
+    else:
+        app.state.admin = AdminContext(settings)
     app.include_router(router)
 
 

@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
 from fastapi import HTTPException, Request
 
 from server.auth import LoginLimiter, SessionSigner
+
+if TYPE_CHECKING:
+    from server.api.admin.limits import DbLoginLimiter
 from server.settings import Settings
 
 
 @dataclass
 class AdminContext:
     settings: Settings
-    limiter: LoginLimiter = field(default_factory=LoginLimiter)
+    limiter: LoginLimiter | DbLoginLimiter = field(default_factory=LoginLimiter)  # DbLoginLimiter: PostgreSQL
     _signer: SessionSigner | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 

@@ -213,6 +213,7 @@ class LiveRow(BaseModel):
     connected: bool
     spectators: int
     lateness: LatenessOut
+    node_id: str | None = None  # the server node that runs the drive
 
 
 # --- trials -----------------------------------------------------------------------------------------
