@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import random
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -44,11 +45,18 @@ from server.sim.model import CarState, TaskModel
 from server.sim.trial import Observation
 from study_protocol.schema import Protocol, Question
 
-RECONNECT_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 5.0)  # the page's back-off
+RECONNECT_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 5.0)  # the page's back-off, jittered as the page does (`jitter`)
 HTTP_RETRY_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 5.0)
 REQUEST_TIMEOUT_S = 15.0
 CONNECT_TIMEOUT_S = 8.0  # no hello this long after opening: try again
 SILENCE_TIMEOUT_S = 5.0  # no message this long on an open socket (not paused): treat it as dead
+def jitter(delay_s: float) -> float:
+    """A retry delay drawn from [d/2, 3d/2) (web/common/backoff.js): bots that lost the same server
+    come back spread out, not in lockstep. Not from the bot's seeded generator: the timing of a retry
+    must not shift the simulated driver's draws."""
+    return delay_s * (0.5 + random.random())
+
+
 MAX_FAILURES = 12  # failed attempts in a row before the bot gives up
 PAUSED_SLACK_S = 15.0  # waiting while paused: the grace period plus this
 
@@ -190,7 +198,7 @@ class SessionBot:
                                    detail.get("step"))
                 problem = f"HTTP {r.status_code}"
             self._log(f"{method} {path}: {problem}; retrying")
-            await asyncio.sleep(HTTP_RETRY_DELAYS_S[min(attempt, len(HTTP_RETRY_DELAYS_S) - 1)])
+            await asyncio.sleep(jitter(HTTP_RETRY_DELAYS_S[min(attempt, len(HTTP_RETRY_DELAYS_S) - 1)]))
         raise BotError(f"{method} {path} failed {MAX_FAILURES} times in a row")
 
     async def _api(self, method: str, action: str, body: dict | None = None) -> dict:
@@ -335,8 +343,8 @@ class SessionBot:
             failures += 1
             if failures >= MAX_FAILURES:
                 raise BotError(f"the drive of trial {state['trial_index']} lost its connection {failures} times")
-            delay = RECONNECT_DELAYS_S[min(failures - 1, len(RECONNECT_DELAYS_S) - 1)]
-            self._log(f"trial {state['trial_index']}: connection lost ({result}); reconnecting in {delay:g} s")
+            delay = jitter(RECONNECT_DELAYS_S[min(failures - 1, len(RECONNECT_DELAYS_S) - 1)])
+            self._log(f"trial {state['trial_index']}: connection lost ({result}); reconnecting in {delay:.2f} s")
             await asyncio.sleep(delay)
 
     async def _connection(self) -> str:

@@ -317,19 +317,19 @@ class SessionManager:
         of another node sends to this node's spectators."""
         kind, pid = message.get("kind"), str(message.get("pid", ""))
         if kind == "watch":
-            await self._watch(pid, str(message.get("from", "")))
+            await self._watch(pid, str(message.get("from", "")), message.get("sid"))
             return
         for queue in list(self.remote_spectators.get(pid, ())):
             queue.put_nowait(message)
 
-    async def _watch(self, public_id: str, node: str) -> None:
+    async def _watch(self, public_id: str, node: str, sid: str | None) -> None:
         lt = self.find(public_id)
         if lt is None or lt.state == "ended":
             await self.bus.send(node, {"kind": "not_live", "pid": public_id})
             return
         lapse = time.monotonic() + self.expiry_s
-        if node in lt.remote_watchers:  # a renewal
-            lt.remote_watchers[node] = lapse
+        lt.remote_watchers[node] = lapse
+        if sid is None:  # a renewal (or a watch of a spectator whose node was forgotten: it gets what comes)
             return
         first = [lt.hello(resumed=False)]
         if lt.last_frame is not None:
@@ -337,8 +337,7 @@ class SessionManager:
         if lt.state == "paused":
             first.append({"type": "paused", "reason": "connection lost", "grace_s": lt.protocol.trial.grace_period_s})
         for msg in first:
-            await self.bus.send(node, {"kind": "msg", "pid": public_id, "msg": msg, "first": True})
-        lt.remote_watchers[node] = lapse
+            await self.bus.send(node, {"kind": "msg", "pid": public_id, "msg": msg, "to": sid})
 
     def subscribe(self, public_id: str) -> asyncio.Queue:
         queue: asyncio.Queue = asyncio.Queue()

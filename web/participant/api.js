@@ -1,7 +1,9 @@
 // HTTP client of the participant API (docs/protocol.md, "Participant flow").
 // Network failures, timeouts and server errors (5xx) are retried with the same request until they
 // succeed; the caller is told so that it can say "Connection problem, retrying…". Client errors
-// (4xx) are thrown as ApiError for the flow to handle.
+// (4xx) are thrown as ApiError for the flow to handle. Retry delays are jittered (common/backoff.js).
+
+import { jitter } from "/web/common/backoff.js";
 
 const RETRY_DELAYS_MS = [500, 1000, 2000, 4000, 5000];
 const REQUEST_TIMEOUT_MS = 15000;
@@ -72,7 +74,7 @@ export function createApi(token, { onRetrying = () => {}, onRecovered = () => {}
         throw await readError(response);
       }
       onRetrying(attempt + 1);
-      await sleep(RETRY_DELAYS_MS[Math.min(attempt, RETRY_DELAYS_MS.length - 1)]);
+      await sleep(jitter(RETRY_DELAYS_MS[Math.min(attempt, RETRY_DELAYS_MS.length - 1)]));
     }
   }
 

@@ -1,6 +1,7 @@
 // The driving step: the WebSocket of docs/protocol.md ("Driving"), the keyboard, and the render
 // loop that draws the road with web/common/road.js at the display's frame rate.
 
+import { jitter } from "/web/common/backoff.js";
 import { FrameBuffer, RoadView } from "/web/common/road.js";
 import { h } from "./dom.js";
 import { KeySender, arrowOf } from "./keys.js";
@@ -424,7 +425,7 @@ class DriveSession {
       this._showMessage("Connecting to the drive…", "quiet");
       this._showBanner("Connection problem — trying to reconnect…", "warn");
     }
-    const delay = RECONNECT_DELAYS_MS[Math.min(this.reconnectAttempt, RECONNECT_DELAYS_MS.length - 1)];
+    const delay = jitter(RECONNECT_DELAYS_MS[Math.min(this.reconnectAttempt, RECONNECT_DELAYS_MS.length - 1)]);
     this.reconnectAttempt += 1;
     clearTimeout(this.timers.reconnect);
     this.timers.reconnect = setTimeout(() => this._connect(), delay);

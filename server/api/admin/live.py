@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import secrets
 import statistics
 import time
 from datetime import timedelta
@@ -125,11 +126,14 @@ async def _spectate_remote(ws: WebSocket, public_id: str, node: str) -> None:
     sessions = ws.app.state.sessions
     queue = sessions.subscribe(public_id)
     period = ws.app.state.admin.settings.heartbeat_s
-    me = {"kind": "watch", "pid": public_id, "from": sessions.node_id}
+    sid = secrets.token_hex(8)  # this spectator: the running node addresses the first messages to it
 
     async def renew() -> None:
+        first = True
         while True:
-            await sessions.bus.send(node, me)
+            await sessions.bus.send(node, {"kind": "watch", "pid": public_id, "from": sessions.node_id,
+                                           **({"sid": sid} if first else {})})
+            first = False
             await asyncio.sleep(period)
 
     async def listen() -> None:  # what the spectator sends is ignored; its leaving ends the watch
@@ -169,9 +173,11 @@ async def _spectate_remote(ws: WebSocket, public_id: str, node: str) -> None:
             if message["kind"] == "end":
                 await ws.close(1000, "trial over")
                 break
-            if message["kind"] == "msg" and (started or message.get("first")):
-                started = True
-                await ws.send_json(message["msg"])
+            if message["kind"] == "msg":
+                to = message.get("to")
+                if (to is None and started) or to == sid:  # another spectator's first messages are not ours
+                    started = True
+                    await ws.send_json(message["msg"])
     except RuntimeError:
         pass  # the spectator went away mid-send
     finally:

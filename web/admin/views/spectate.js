@@ -2,6 +2,7 @@
 // countdown, paused), drawn with the participant page's renderer. Between trials it waits and
 // reconnects when the participant's next trial starts.
 
+import { jitter } from "/web/common/backoff.js";
 import { FrameBuffer, RoadView } from "/web/common/road.js";
 import { get } from "../api.js";
 import { badge, fill, h, kv, num, shortId } from "../dom.js";
@@ -90,7 +91,7 @@ export function render(root, [publicId]) {
         return;
       }
       say(event.code === 1000 ? "Trial over. Waiting for the next trial…" : "Not driving right now. Waiting for a trial to start…");
-      state.timer = setTimeout(waitForTrial, RECONNECT_MS);
+      state.timer = setTimeout(waitForTrial, jitter(RECONNECT_MS));
     };
   }
 
@@ -102,7 +103,7 @@ export function render(root, [publicId]) {
     } catch {
       // keep waiting
     }
-    state.timer = setTimeout(waitForTrial, RECONNECT_MS);
+    state.timer = setTimeout(waitForTrial, jitter(RECONNECT_MS));
   }
 
   async function refreshInfo() {
