@@ -81,8 +81,8 @@ def beat(db: Database, node_id: str, expiry_s: float, live: list) -> int:
                                                 LiveSession.node_id == node_id).values(**live_row_values(lt)))
         swept = flow.abandon_dead_nodes_trials(s, node_id=node_id, expiry_s=expiry_s)
         fresh = now - timedelta(seconds=expiry_s)
-        dead = select(Node.id).where(Node.heartbeat_at < fresh, Node.id != node_id).scalar_subquery()
-        s.execute(delete(LiveSession).where(LiveSession.node_id.in_(dead)))
+        alive = select(Node.id).where(Node.heartbeat_at >= fresh).scalar_subquery()
+        s.execute(delete(LiveSession).where(LiveSession.node_id != node_id, LiveSession.node_id.not_in(alive)))
         s.execute(delete(Node).where(Node.heartbeat_at < now - timedelta(seconds=max(expiry_s * 30, 300))))
     return swept
 

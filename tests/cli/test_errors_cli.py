@@ -11,7 +11,7 @@ import pytest
 
 
 def _run(*args: str, cwd) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "MERGE_STUDY_DB_URL"}
+    env = {k: v for k, v in os.environ.items() if k not in ("MERGE_STUDY_DB_URL", "MERGE_STUDY_SECRET_KEY")}
     return subprocess.run([sys.executable, "-m", "server", *args], capture_output=True, text=True, timeout=120,
                           cwd=cwd, env=env)
 
@@ -24,6 +24,8 @@ CASES = [
     (("export", "--db", "sqlite:///missing.sqlite", "--out", "e"), "no database file at {cwd}/missing.sqlite"),
     (("virtual-study", "--participants", "1", "--db", "not-a-url", "--no-progress"), "not a database URL"),
     (("serve", "--db", "mysql://x@y/z"), "unsupported database 'mysql'"),
+    # nodes sharing a PostgreSQL must share the cookie key: refused before any connection is tried
+    (("serve", "--db", "postgresql://nobody@127.0.0.1:1/x"), "set MERGE_STUDY_SECRET_KEY"),
     (("serve", "--port", "99999"), "port: Input should be less than or equal to 65535"),
     (("migrate", "--db", "mysql://x@y/z"), "unsupported database 'mysql'"),
     (("admin", "list", "--db", "sqlite:///missing.sqlite"), "no database at {cwd}/missing.sqlite (--db)"),

@@ -16,7 +16,8 @@ from server.db.database import MIGRATIONS_DIR
 from server.db.models import Base
 from server.settings import Settings
 
-TABLES = {"studies", "participants", "trials", "ticks", "responses", "events", "admins", "admin_sessions"}
+TABLES = {"studies", "participants", "trials", "ticks", "responses", "events", "admins", "admin_sessions",
+          "nodes", "login_attempts", "live_sessions"}
 
 
 def test_upgrade_from_empty_to_head_and_down_again(db_url):

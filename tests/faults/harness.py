@@ -51,6 +51,8 @@ class FaultServer:
                  env: dict | None = None, seed: int = 7):
         self.tmp, self.db_url, self.pool_size = tmp, db_url, pool_size
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        if db_url.startswith("postgresql"):  # a shared database: serve refuses to start without the key
+            self.env.setdefault("MERGE_STUDY_SECRET_KEY", "fault-tests-" + "k" * 32)
         self.proc: subprocess.Popen | None = None
         self.output: list[str] = []
         self.children: set[int] = set()  # every worker pid seen, killed at the end if still alive

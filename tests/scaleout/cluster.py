@@ -1,0 +1,198 @@
+"""Several real `merge-study serve` nodes on one real PostgreSQL behind a real nginx, on loopback.
+
+`Cluster` renders deploy/nginx/merge-study.conf (the configuration docs/deploy.md gives) with its
+ports into a minimal nginx.conf of its own (pid, logs and temp files in the test's folder), starts
+the nodes with the proxy's address in ``--forwarded-allow-ips`` and short heartbeats, and can SIGKILL
+a node with its session workers (a machine that dies) or start it again.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from tests.integration.live_server import free_port
+
+REPO = Path(__file__).resolve().parents[2]
+SITE_CONF = REPO / "deploy" / "nginx" / "merge-study.conf"
+SECRET_KEY = "scaleout-tests-" + "s" * 40
+HEARTBEAT_S, EXPIRY_S = 1.0, 4.0
+
+
+def nginx_binary() -> str:
+    found = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+    if found is None:
+        raise RuntimeError("nginx is not installed (scripts/test installs Debian's nginx)")
+    return found
+
+
+def render_site(listen: str, node_ports: list[int]) -> str:
+    """deploy/nginx/merge-study.conf with its placeholders replaced (a placeholder alone on its line)."""
+    text = SITE_CONF.read_text(encoding="utf-8")
+    text, n_listen = re.subn(r"^(\s*listen )@LISTEN@;$", rf"\g<1>{listen};", text, flags=re.M)
+
+    def nodes(match: re.Match) -> str:
+        indent = match.group(1)
+        return "\n".join(f"{indent}server 127.0.0.1:{port} max_fails=1 fail_timeout=10s;" for port in node_ports)
+
+    text, n_nodes = re.subn(r"^(\s*)@NODES@$", nodes, text, flags=re.M)
+    assert n_listen == 1 and n_nodes == 2, "deploy/nginx/merge-study.conf lost a placeholder"
+    return text
+
+
+class Nginx:
+    def __init__(self, folder: Path, node_ports: list[int]):
+        self.folder = folder
+        self.port = free_port()
+        self.base, self.ws_base = f"http://127.0.0.1:{self.port}", f"ws://127.0.0.1:{self.port}"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "merge-study.conf").write_text(render_site(f"127.0.0.1:{self.port}", node_ports))
+        user = "user root;\n" if os.geteuid() == 0 else ""  # its workers write temp files in the test's folder
+        (folder / "nginx.conf").write_text(f"""\
+{user}worker_processes 1;
+daemon off;
+pid {folder}/nginx.pid;
+error_log {folder}/error.log warn;
+events {{ worker_connections 512; }}
+http {{
+    access_log off;
+    client_body_temp_path {folder}/body;
+    proxy_temp_path {folder}/proxy;
+    fastcgi_temp_path {folder}/fastcgi;
+    uwsgi_temp_path {folder}/uwsgi;
+    scgi_temp_path {folder}/scgi;
+    include {folder}/merge-study.conf;
+}}
+""")
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> Nginx:
+        conf = str(self.folder / "nginx.conf")
+        check = subprocess.run([nginx_binary(), "-t", "-p", str(self.folder), "-c", conf],
+                               capture_output=True, text=True)
+        assert check.returncode == 0, check.stderr
+        self.proc = subprocess.Popen([nginx_binary(), "-p", str(self.folder), "-c", conf],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                httpx.get(self.base + "/healthz", timeout=2)
+                return self
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        raise RuntimeError("nginx did not start: " + (self.folder / "error.log").read_text())
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGQUIT)  # graceful: the workers finish and exit
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+class Node:
+    """One `merge-study serve` node of the cluster."""
+
+    def __init__(self, folder: Path, db_url: str, node_id: str, *, pool_size: int = 2, world: str = "sumo"):
+        self.folder, self.db_url, self.node_id, self.pool_size, self.world = folder, db_url, node_id, pool_size, world
+        self.port = free_port()
+        self.base, self.ws_base = f"http://127.0.0.1:{self.port}", f"ws://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+        self.output: list[str] = []
+        self.children: set[int] = set()
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def start(self, timeout_s: float = 90.0) -> Node:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "MERGE_STUDY_SECRET_KEY": SECRET_KEY,
+               "MERGE_STUDY_NODE_ID": self.node_id, "MERGE_STUDY_HEARTBEAT_S": str(HEARTBEAT_S),
+               "MERGE_STUDY_NODE_EXPIRY_S": str(EXPIRY_S)}
+        self.output = []
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server", "serve", "--port", str(self.port), "--db", self.db_url,
+             "--pool-size", str(self.pool_size), "--world", self.world, "--log-level", "warning",
+             "--forwarded-allow-ips", "127.0.0.1"],
+            cwd=self.folder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        out, proc = self.output, self.proc
+        threading.Thread(target=lambda: [out.append(line) for line in proc.stdout], daemon=True).start()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"node {self.node_id} exited:\n" + "".join(self.output))
+            try:
+                if httpx.get(self.base + "/healthz", timeout=2).json().get("node_id") == self.node_id:
+                    self.workers()
+                    return self
+            except (httpx.HTTPError, ValueError):
+                pass
+            time.sleep(0.1)
+        self.proc.kill()
+        raise RuntimeError(f"node {self.node_id} did not start:\n" + "".join(self.output))
+
+    def workers(self) -> list[int]:
+        """Pids of the node's session worker processes (spawned children)."""
+        pids = []
+        for task in Path(f"/proc/{self.proc.pid}/task").iterdir():
+            for pid in (task / "children").read_text().split():
+                try:
+                    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+                except OSError:
+                    continue
+                if b"spawn_main" in cmd:
+                    pids.append(int(pid))
+        self.children.update(pids)
+        return pids
+
+    def kill_machine(self) -> None:
+        """SIGKILL the node and its session workers at once: nothing of it stores anything any more."""
+        pids = self.workers()
+        self.proc.kill()
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.workers()
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        for pid in self.children:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+class Cluster:
+    def __init__(self, folder: Path, db_url: str, node_ids: tuple[str, ...] = ("node-a", "node-b"),
+                 pool_size: int = 2):
+        self.db_url = db_url
+        self.nodes = {nid: Node(folder / nid, db_url, nid, pool_size=pool_size) for nid in node_ids}
+        self.nginx = Nginx(folder / "nginx", [n.port for n in self.nodes.values()])
+
+    def start(self) -> Cluster:
+        for node in self.nodes.values():  # one after the other: 2 cores, and the first one migrates
+            node.start()
+        self.nginx.start()
+        return self
+
+    def stop(self) -> None:
+        self.nginx.stop()
+        for node in self.nodes.values():
+            node.stop()
