@@ -114,6 +114,9 @@ class Node:
         folder.mkdir(parents=True, exist_ok=True)
 
     def start(self, timeout_s: float = 90.0) -> Node:
+        return self.launch().wait_ready(timeout_s)
+
+    def launch(self) -> Node:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "MERGE_STUDY_SECRET_KEY": SECRET_KEY,
                "MERGE_STUDY_NODE_ID": self.node_id, "MERGE_STUDY_HEARTBEAT_S": str(HEARTBEAT_S),
                "MERGE_STUDY_NODE_EXPIRY_S": str(EXPIRY_S)}
@@ -125,6 +128,9 @@ class Node:
             cwd=self.folder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         out, proc = self.output, self.proc
         threading.Thread(target=lambda: [out.append(line) for line in proc.stdout], daemon=True).start()
+        return self
+
+    def wait_ready(self, timeout_s: float = 90.0) -> Node:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -187,8 +193,10 @@ class Cluster:
         self.nginx = Nginx(folder / "nginx", [n.port for n in self.nodes.values()])
 
     def start(self) -> Cluster:
-        for node in self.nodes.values():  # one after the other: 2 cores, and the first one migrates
-            node.start()
+        for node in self.nodes.values():  # together (the database is migrated already)
+            node.launch()
+        for node in self.nodes.values():
+            node.wait_ready()
         self.nginx.start()
         return self
 

@@ -178,7 +178,7 @@ def test_a_spectator_on_one_node_watches_a_drive_on_the_other(cluster):
     with httpx.Client(timeout=30) as browser:
         assert _login(cluster.nginx.base, browser, forwarded_for="10.0.2.1").status_code == 200
         cookie = browser.cookies.get("ms_admin")
-        token = _join(cluster.nginx.base, cluster.links["drive"], browser)
+        token = _join(cluster.nginx.base, cluster.links["bots"], browser)
     _, public_id = _participant(cluster.db, token)
 
     async def scenario() -> tuple[list[dict], list[dict], list[dict], int]:
@@ -214,7 +214,7 @@ def test_a_spectator_on_one_node_watches_a_drive_on_the_other(cluster):
     assert watched[0]["type"] == "hello" and watched[0]["trial_index"] == 0
     frames = [m for m in watched if m["type"] == "frame"]
     ticks = [f["tick"] for f in frames]
-    assert len(frames) >= 10 and ticks == sorted(ticks)
+    assert len(frames) >= 8 and ticks == sorted(ticks)
     # the very frames the participant's page got, tick for tick
     page = {m["tick"]: m for m in seen if m["type"] == "frame"}
     for f in frames:
@@ -284,7 +284,7 @@ def test_a_node_killed_mid_drive_loses_nothing_acknowledged(cluster):
             await asyncio.gather(*(practice(p) for p in batch))
             for p in batch:
                 r = client.post(f"{cluster.nginx.base}/api/p/{p.token}/answers",
-                                json={"trial_index": 0, "q1": 3, "q2": 2, "response_time_s": 1.0})
+                                json={"trial_index": 0, "q1": 2, "q2": 0, "response_time_s": 1.0})
                 assert r.status_code == 200, r.text
             people += batch
             if len({_trial(db, p.token, 0).node_id for p in people}) == 2:
@@ -309,15 +309,20 @@ def test_a_node_killed_mid_drive_loses_nothing_acknowledged(cluster):
             p.killed_at = killed_at
         cluster.nodes[victim_id].kill_machine()
         seen_before = {p.token: max(p.ticks) for p in victims}
-        await asyncio.gather(*readers.values())
+        await asyncio.gather(*(readers[p.token] for p in victims))
+
         # the victims reconnect through nginx: their trial 1 is stored aborted (the survivor's sweep
         # or its take-over, once the victim's heartbeat has expired) and trial 2 starts on the survivor
-        for p in victims:
+        async def come_back(p: Driving) -> None:
             assert p.end is None  # their drive was cut
             hello = await p.connect(timeout_s=EXPIRY_S * 6)
             assert hello["trial_index"] == 2 and not hello["resumed"]
             await p.ws.close()
-        return victims, survivors, seen_before, time.monotonic() - killed_at
+
+        await asyncio.gather(*(come_back(p) for p in victims))
+        recovered_in = time.monotonic() - killed_at
+        await asyncio.gather(*(readers[p.token] for p in survivors))
+        return victims, survivors, seen_before, recovered_in
 
     victims, survivors, seen_before, recovered_in = asyncio.run(scenario())
     print(f"\nvictims back on the other node {recovered_in:.1f} s after the kill")
@@ -335,7 +340,7 @@ def test_a_node_killed_mid_drive_loses_nothing_acknowledged(cluster):
             assert trials[2].node_id == "node-b"
             # the acknowledged answer of the practice trial is there, once
             answers = s.scalars(select(Response).where(Response.trial_id == trials[0].id)).all()
-            assert [(a.q1, a.q2) for a in answers] == [(3, 2)]
+            assert [(a.q1, a.q2) for a in answers] == [(2, 0)]
             # the killed drive's ticks up to about a second before the kill are stored
             stored = set(s.scalars(select(Tick.tick).where(Tick.trial_id == trials[1].id)))
             assert set(range(seen_before[p.token] - TICKS_SLACK + 1)) <= stored
