@@ -15,7 +15,7 @@ from server.api.schemas import KeysMsg
 from server.db import queries
 from server.runtime import flow
 from server.runtime import messages as m
-from server.runtime.sessions import SessionManager
+from server.runtime.sessions import LIVE_ELSEWHERE, SessionManager
 
 router = APIRouter(tags=["driving"])
 
@@ -23,6 +23,7 @@ MAX_MESSAGE_BYTES = 1024
 MAX_MESSAGES_PER_S = 60
 
 CLOSE_TOO_BIG = 1009
+CLOSE_TRY_AGAIN = 1013  # the drive runs on another live node (several nodes on one PostgreSQL)
 CLOSE_BAD_MESSAGE = 4400
 CLOSE_OTHER_ORIGIN = 4403
 CLOSE_UNKNOWN = 4404
@@ -85,6 +86,8 @@ async def drive(ws: WebSocket, token: str) -> None:
     try:
         live = await manager.attach(token, pid, ws)
     except flow.FlowError as exc:
+        if exc.code == LIVE_ELSEWHERE:  # its node is alive: the page retries (the proxy routes it there)
+            return await _refuse(ws, CLOSE_TRY_AGAIN, exc.message, exc.code)
         code = {404: CLOSE_UNKNOWN, 410: CLOSE_FINISHED}.get(exc.status, CLOSE_NOT_DRIVING)
         return await _refuse(ws, code, exc.message, exc.code)
     limit = _RateLimit(MAX_MESSAGES_PER_S)
