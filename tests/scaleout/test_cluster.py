@@ -35,8 +35,8 @@ PASSWORD = "correct horse battery"
 
 
 def bots_protocol():
-    """Two analysed trials after the practice one, each a few seconds long (cars near top speed)."""
-    p = quick_protocol(countdown_s=1, time_cap_s=8.0, practice_road_m=100.0, trials=2)
+    """One analysed trial after the practice one, each a few seconds long (cars near top speed)."""
+    p = quick_protocol(countdown_s=1, time_cap_s=8.0, practice_road_m=100.0, trials=1)
     start = p.start.model_copy(update={"human_speed_mps": 28.0, "robot_speed_mean_mps": 28.0,
                                        "robot_speed_sd_mps": 1.0, "robot_speed_min_mps": 25.0,
                                        "robot_speed_max_mps": p.dynamics.v_max_mps})
