@@ -301,7 +301,7 @@ def test_a_node_killed_mid_drive_loses_nothing_acknowledged(cluster):
             assert (await p.connect())["trial_index"] == 1
         readers = {p.token: asyncio.create_task(p.read()) for p in people}
         deadline = time.monotonic() + 30
-        while min((p.ticks[-1] if p.ticks else -1) for p in people) < 10:
+        while min((p.ticks[-1] if p.ticks else -1) for p in people) < 3:  # every drive going, none over
             assert time.monotonic() < deadline, "the drives did not get going"
             await asyncio.sleep(0.05)
         killed_at = time.monotonic()
