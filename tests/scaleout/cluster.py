@@ -93,7 +93,7 @@ http {{
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGQUIT)  # graceful: the workers finish and exit
+            self.proc.terminate()  # fast shutdown: the test is over, nothing to drain
             try:
                 self.proc.wait(10)
             except subprocess.TimeoutExpired:
@@ -202,5 +202,9 @@ class Cluster:
 
     def stop(self) -> None:
         self.nginx.stop()
+        for node in self.nodes.values():  # all at once, then wait for each
+            if node.proc is not None and node.proc.poll() is None:
+                node.workers()
+                node.proc.terminate()
         for node in self.nodes.values():
             node.stop()
