@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import secrets
 import uuid
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 
 from sqlalchemy import (
     BigInteger,
@@ -36,6 +36,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    func,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -278,9 +279,16 @@ class AdminSession(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
+def heartbeat_fresh(expiry_s: float):
+    """``Node.heartbeat_at`` younger than ``expiry_s``, by the database's clock: the stamps are the
+    database's too (`func.now()`), so the nodes' own clocks never enter the comparison."""
+    return Node.heartbeat_at >= func.now() - timedelta(seconds=expiry_s)
+
+
 class Node(Base):
     """A `merge-study serve` process on the database, alive while ``heartbeat_at`` is recent
-    (server/runtime/nodes.py): its open trials are recovered by another node once it has expired."""
+    (server/runtime/nodes.py): its open trials are recovered by another node once it has expired.
+    Stamped with the database's clock (`heartbeat_fresh`)."""
 
     __tablename__ = "nodes"
 

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import secrets
 from dataclasses import dataclass
-from datetime import timedelta
 
 from sqlalchemy import func, or_, select
 from sqlalchemy.orm import Session, object_session
 
 from server.db import queries
-from server.db.models import Node, Participant, Response, Trial, utcnow
+from server.db.models import Node, Participant, Response, Trial, heartbeat_fresh, utcnow
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
 
@@ -218,10 +217,9 @@ def abandon_open_trials(s: Session, *, node_id: str | None = None, expiry_s: flo
 
 
 def live_node_ids(exclude: str, expiry_s: float):
-    """The ids of the nodes (other than ``exclude``) whose heartbeat is younger than ``expiry_s``, as a
-    subquery: the clock is the database's own stamps, compared with this process's clock."""
-    fresh = utcnow() - timedelta(seconds=expiry_s)
-    return select(Node.id).where(Node.heartbeat_at >= fresh, Node.id != exclude).scalar_subquery()
+    """The ids of the nodes (other than ``exclude``) whose heartbeat is younger than ``expiry_s`` by
+    the database's clock, as a subquery."""
+    return select(Node.id).where(heartbeat_fresh(expiry_s), Node.id != exclude).scalar_subquery()
 
 
 def abandon_dead_nodes_trials(s: Session, *, node_id: str, expiry_s: float) -> int:

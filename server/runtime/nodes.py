@@ -19,12 +19,11 @@ import logging
 import os
 import socket
 import statistics
-from datetime import timedelta
 
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, func, select, update
 
 from server.db import Database
-from server.db.models import LiveSession, Node, utcnow
+from server.db.models import LiveSession, Node, heartbeat_fresh, utcnow
 from server.runtime import flow
 
 log = logging.getLogger("merge_study.nodes")
@@ -33,7 +32,7 @@ log = logging.getLogger("merge_study.nodes")
 def register(db: Database, node_id: str) -> None:
     """This node's row, stamped now (a restart with the same id takes its row over)."""
     with db.session() as s:
-        now = utcnow()
+        now = func.now()  # the database's clock, as every stamp and comparison of heartbeats
         row = s.get(Node, node_id)
         if row is None:
             s.add(Node(id=node_id, host=socket.gethostname()[:255], pid=os.getpid(), started_at=now, heartbeat_at=now))
@@ -51,9 +50,8 @@ def unregister(db: Database, node_id: str) -> None:
 
 
 def alive_node_ids(db: Database, expiry_s: float) -> set[str]:
-    fresh = utcnow() - timedelta(seconds=expiry_s)
     with db.session() as s:
-        return set(s.scalars(select(Node.id).where(Node.heartbeat_at >= fresh)))
+        return set(s.scalars(select(Node.id).where(heartbeat_fresh(expiry_s))))
 
 
 def live_row_values(lt) -> dict:
@@ -73,17 +71,16 @@ def beat(db: Database, node_id: str, expiry_s: float, live: list) -> int:
     """One heartbeat, one transaction: stamp this node, refresh its registry rows, and store the open
     trials of dead nodes as aborted. Returns how many trials were stored aborted."""
     with db.session() as s:
-        now = utcnow()
+        now = func.now()
         if s.execute(update(Node).where(Node.id == node_id).values(heartbeat_at=now)).rowcount == 0:
             s.add(Node(id=node_id, host=socket.gethostname()[:255], pid=os.getpid(), started_at=now, heartbeat_at=now))
         for lt in live:
             s.execute(update(LiveSession).where(LiveSession.participant_id == lt.participant_id,
                                                 LiveSession.node_id == node_id).values(**live_row_values(lt)))
         swept = flow.abandon_dead_nodes_trials(s, node_id=node_id, expiry_s=expiry_s)
-        fresh = now - timedelta(seconds=expiry_s)
-        alive = select(Node.id).where(Node.heartbeat_at >= fresh).scalar_subquery()
+        alive = select(Node.id).where(heartbeat_fresh(expiry_s)).scalar_subquery()
         s.execute(delete(LiveSession).where(LiveSession.node_id != node_id, LiveSession.node_id.not_in(alive)))
-        s.execute(delete(Node).where(Node.heartbeat_at < now - timedelta(seconds=max(expiry_s * 30, 300))))
+        s.execute(delete(Node).where(~heartbeat_fresh(max(expiry_s * 30, 300))))
     return swept
 
 

@@ -20,13 +20,12 @@ import logging
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from datetime import timedelta
 
 from sqlalchemy import delete, select
 from starlette.websockets import WebSocket, WebSocketState
 
 from server.db import Database, queries
-from server.db.models import LiveSession, Node, Participant, Trial, utcnow
+from server.db.models import LiveSession, Node, Participant, Trial, heartbeat_fresh, utcnow
 from server.runtime import flow
 from server.runtime import messages as m
 from server.runtime.pool import WorkerHandle, WorkerPool
@@ -156,8 +155,7 @@ class SessionManager:
         if trial.node_id is None or not self.shared:
             trial.node_id = self.node_id  # an unclaimed open trial (from before nodes): this node runs it
             return trial
-        alive = s.scalar(select(Node.id).where(Node.id == trial.node_id,
-                                               Node.heartbeat_at >= utcnow() - timedelta(seconds=self.expiry_s)))
+        alive = s.scalar(select(Node.id).where(Node.id == trial.node_id, heartbeat_fresh(self.expiry_s)))
         if alive is not None:
             raise flow.FlowError(409, LIVE_ELSEWHERE, "this drive is running on another server node: try again")
         flow.end_trial(s, trial.id, None, outcome="aborted", reason=f"server node {trial.node_id} stopped")

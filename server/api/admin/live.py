@@ -6,7 +6,6 @@ import asyncio
 import secrets
 import statistics
 import time
-from datetime import timedelta
 from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Request, WebSocket
@@ -16,7 +15,7 @@ from server.api.admin.context import context
 from server.api.admin.schemas import LatenessOut, LiveRow
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin, identify
 from server.db import queries
-from server.db.models import LiveSession, Node, Participant, Trial, utcnow
+from server.db.models import LiveSession, Node, Participant, Trial, heartbeat_fresh, utcnow
 from server.runtime.sessions import LiveTrial
 
 router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRoute, dependencies=DOCUMENTED)
@@ -40,7 +39,6 @@ def _other_nodes_rows(request: Request) -> list[LiveRow]:
     """The drives of the other live nodes, from the ``live_sessions`` registry (at most one of their
     heartbeats old)."""
     sessions = request.app.state.sessions
-    fresh = utcnow() - timedelta(seconds=sessions.expiry_s)
     rows = []
     with request.app.state.db.session() as s:
         found = s.execute(
@@ -48,7 +46,7 @@ def _other_nodes_rows(request: Request) -> list[LiveRow]:
             .join(Trial, Trial.id == LiveSession.trial_id)
             .join(Participant, Participant.id == LiveSession.participant_id)
             .join(Node, Node.id == LiveSession.node_id)
-            .where(LiveSession.node_id != sessions.node_id, Node.heartbeat_at >= fresh, Trial.outcome.is_(None))
+            .where(LiveSession.node_id != sessions.node_id, heartbeat_fresh(sessions.expiry_s), Trial.outcome.is_(None))
             .order_by(LiveSession.started_at)).all()
         now = utcnow()
         for row, trial, p in found:
@@ -114,10 +112,9 @@ def _find(ws: WebSocket, public_id: str) -> LiveTrial | None:
 
 def _running_node(db, public_id: str, expiry_s: float) -> str | None:
     """The live node that runs this participant's drive, from the registry (None: not driving)."""
-    fresh = utcnow() - timedelta(seconds=expiry_s)
     with db.session() as s:
         return s.scalar(select(LiveSession.node_id).join(Node, Node.id == LiveSession.node_id)
-                        .where(LiveSession.public_id == public_id, Node.heartbeat_at >= fresh))
+                        .where(LiveSession.public_id == public_id, heartbeat_fresh(expiry_s)))
 
 
 async def _spectate_remote(ws: WebSocket, public_id: str, node: str) -> None:
