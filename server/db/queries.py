@@ -248,10 +248,11 @@ def schedule_of(participant: Participant) -> list[TrialSpec]:
 # --- trials ------------------------------------------------------------------------------------
 def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planner_mode: str,
                 world: str, safety: str | None = None, tiebreak_seed: int | None = None,
-                planner_budget_s: float | None = None) -> Trial:
-    """The trial row of ``spec`` for this participant, created on the first call. ``tiebreak_seed``
-    and ``planner_budget_s`` are what the runner gives the robot (its tie-break generator's seed,
-    paper mode's budget per call), recorded for `merge-study replay`."""
+                planner_budget_s: float | None = None, node_id: str | None = None) -> Trial:
+    """The trial row of ``spec`` for this participant, created on the first call (by ``node_id``,
+    the server node that runs it). ``tiebreak_seed`` and ``planner_budget_s`` are what the runner
+    gives the robot (its tie-break generator's seed, paper mode's budget per call), recorded for
+    `merge-study replay`."""
     if world not in WORLDS:
         raise ValueError(f"world {world!r} is not one of {', '.join(WORLDS)}")
     s.flush()  # the participant needs its id
@@ -265,7 +266,7 @@ def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planne
             road_length_m=float(spec.road_length_m), alpha=float(spec.alpha), seed=int(spec.seed),
             robot_colour=spec.robot_colour, human_lane=int(spec.human_lane), robot_lane=int(spec.robot_lane),
             human_speed_mps=float(spec.human_speed_mps), robot_speed_mps=float(spec.robot_speed_mps),
-            planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(),
+            planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(), node_id=node_id,
             tiebreak_seed=None if tiebreak_seed is None else int(tiebreak_seed),
             planner_budget_s=None if planner_budget_s is None else float(planner_budget_s),
         ).on_conflict_do_nothing(index_elements=["participant_id", "index"])

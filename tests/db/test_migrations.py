@@ -17,7 +17,8 @@ from server.db.models import Base
 from server.settings import Settings
 
 TABLES = {"studies", "participants", "trials", "ticks", "responses", "events", "admins", "admin_sessions",
-          "client_measurements", "deletions"}
+          "client_measurements", "deletions",
+          "nodes", "login_attempts", "live_sessions"}
 
 
 def test_upgrade_from_empty_to_head_and_down_again(db_url):

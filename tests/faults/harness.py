@@ -33,6 +33,7 @@ from server.db.export import export
 from server.db.models import Participant
 from study_protocol.schema import Protocol
 from tests.integration.live_server import free_port, join_and_reach_trial
+from tests.procs import session_workers
 
 # ticks of a trial are on disk at most ~1 s after they happen: 5 ticks, plus slack for a loaded machine
 TICKS_SLACK = 8
@@ -51,6 +52,8 @@ class FaultServer:
                  env: dict | None = None, seed: int = 7):
         self.tmp, self.db_url, self.pool_size = tmp, db_url, pool_size
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        if db_url.startswith("postgresql"):  # a shared database: serve refuses to start without the key
+            self.env.setdefault("MERGE_STUDY_SECRET_KEY", "fault-tests-" + "k" * 32)
         self.proc: subprocess.Popen | None = None
         self.output: list[str] = []
         self.children: set[int] = set()  # every worker pid seen, killed at the end if still alive
@@ -91,18 +94,10 @@ class FaultServer:
         raise RuntimeError("server did not start:\n" + "".join(self.output))
 
     def workers(self) -> list[int]:
-        """Pids of the server's session worker processes: the fork server's children (the default
-        start method) or spawned children; not the fork server itself nor the resource tracker. The
-        fork server is remembered with them (`alive_children`): it must not outlive the server."""
-        pids = []
-        for pid in _child_pids(self.proc.pid):
-            cmd = _cmdline(pid)
-            if b"spawn_main" in cmd:
-                pids.append(pid)
-            elif b"forkserver" in cmd:
-                self.children.add(pid)
-                pids.extend(_child_pids(pid))
-        self.children.update(pids)
+        """Pids of the server's session worker processes (tests/procs.py); the fork server is
+        remembered with them (`alive_children`): it must not outlive the server either."""
+        pids, fork_servers = session_workers(self.proc.pid)
+        self.children.update(pids, fork_servers)
         return pids
 
     def kill(self) -> None:
@@ -309,19 +304,3 @@ def answer(server: FaultServer, client: httpx.Client, token: str, index: int, q1
     return client.post(f"{server.base}/api/p/{token}/answers",
                        json={"trial_index": index, "q1": q1, "q2": q2, "response_time_s": 1.0})
 
-
-def _child_pids(pid: int) -> list[int]:
-    out: list[int] = []
-    try:
-        for task in Path(f"/proc/{pid}/task").iterdir():
-            out.extend(int(c) for c in (task / "children").read_text().split())
-    except OSError:
-        pass
-    return out
-
-
-def _cmdline(pid: int) -> bytes:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
-    except OSError:
-        return b""
