@@ -27,6 +27,9 @@ class TrialSpec:
     human_speed_mps: float
     robot_speed_mps: float
     robot_colour: str
+    # An adaptive condition's rule (complement, match, fixed; None: a fixed alpha). `alpha` is then the
+    # robot's alpha at the start of the drive: the rule applied to the prior mean (fixed: its alpha).
+    adaptive: str | None = None
 
     @property
     def human_goal(self) -> int:
@@ -38,7 +41,15 @@ class TrialSpec:
 
     @property
     def condition(self) -> Condition:
-        return Condition(road_length_m=self.road_length_m, alpha=self.alpha)
+        if self.adaptive is None:
+            return Condition(road_length_m=self.road_length_m, alpha=self.alpha)
+        return Condition(road_length_m=self.road_length_m, alpha="adaptive", rule=self.adaptive,
+                         fixed_alpha=self.alpha if self.adaptive == "fixed" else None)
+
+    @property
+    def level(self) -> float | str:
+        """The condition's alpha level: the alpha, or the adaptive label (e.g. adaptive-complement)."""
+        return self.condition.level
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -62,6 +73,18 @@ def _conditions(protocol: Protocol, rng: np.random.Generator) -> list[Condition]
     return [design[chosen[i]] for i in order]
 
 
+def start_alpha(protocol: Protocol, cond: Condition) -> float:
+    """The robot's alpha at the start of a drive: the condition's, or its adaptive rule applied to the
+    prior mean of the estimate (server/planning/estimator.py)."""
+    a = cond.adaptive
+    if a is None:
+        return float(cond.alpha)
+    e = protocol.estimator
+    prior = np.full(len(e.grid), 1.0) if e.prior is None else np.asarray(e.prior, dtype=float)
+    mean = float(prior @ np.asarray(e.grid) / prior.sum())
+    return round(a.robot_alpha(mean), 9)
+
+
 def draw_trial(protocol: Protocol, rng: np.random.Generator, index: int, practice: bool,
                cond: Condition) -> TrialSpec:
     """One trial's start state (lanes, robot speed, colour, seed) drawn from the protocol's
@@ -73,7 +96,8 @@ def draw_trial(protocol: Protocol, rng: np.random.Generator, index: int, practic
                           s.robot_speed_min_mps, s.robot_speed_max_mps))
     colour = s.robot_palette[int(rng.integers(0, len(s.robot_palette)))]
     return TrialSpec(
-        index=index, practice=practice, road_length_m=cond.road_length_m, alpha=cond.alpha,
+        index=index, practice=practice, road_length_m=cond.road_length_m, alpha=start_alpha(protocol, cond),
+        adaptive=cond.rule,
         seed=int(rng.integers(0, 2**31 - 1)), human_lane=human_lane, robot_lane=robot_lane,
         human_speed_mps=s.human_speed_mps, robot_speed_mps=round(speed, 6), robot_colour=colour,
     )

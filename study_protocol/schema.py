@@ -54,18 +54,83 @@ class Planner(_Strict):
     )
 
 
+ADAPTIVE_RULES = ("complement", "match", "fixed")
+
+
+class Adaptive(_Strict):
+    """A robot whose alpha follows the online estimate of the human's selfishness (server/planning/
+    estimator.py): `complement` alpha_R = 1 - E[alpha_H], `match` alpha_R = E[alpha_H], `fixed` alpha_R =
+    `alpha` whatever the estimate (a control with the estimator running)."""
+
+    rule: Literal["complement", "match", "fixed"]
+    alpha: float | None = Field(None, ge=0, le=1, description="the fixed rule's alpha (only with rule = fixed)")
+
+    @model_validator(mode="after")
+    def _fixed(self) -> Adaptive:
+        if (self.rule == "fixed") != (self.alpha is not None):
+            raise ValueError("an adaptive condition gives alpha exactly when its rule is fixed")
+        return self
+
+    def robot_alpha(self, mean: float) -> float:
+        """The robot's alpha when the estimate's mean E[alpha_H] is `mean`."""
+        if self.rule == "complement":
+            return min(max(1.0 - mean, 0.0), 1.0)
+        if self.rule == "match":
+            return min(max(mean, 0.0), 1.0)
+        return float(self.alpha)
+
+    @property
+    def label(self) -> str:
+        """The condition level's name in the data and the report, e.g. `adaptive-complement`."""
+        return f"adaptive-{self.rule}" + ("" if self.alpha is None else f"-{self.alpha:g}")
+
+
 class Condition(_Strict):
     road_length_m: float = Field(gt=0, description="road length [m]")
-    alpha: float = Field(ge=0, le=1, description="selfishness factor of the robot")
+    alpha: float | Literal["adaptive"] = Field(description='selfishness factor of the robot, or "adaptive"')
+    rule: Literal["complement", "match", "fixed"] | None = Field(None, description="adaptive: the rule")
+    fixed_alpha: float | None = Field(None, ge=0, le=1, description="adaptive, rule fixed: the alpha")
+
+    @field_validator("alpha")
+    @classmethod
+    def _alpha_range(cls, v):
+        if v != "adaptive" and not 0.0 <= float(v) <= 1.0:
+            raise ValueError(f"alpha {v} is outside [0, 1]")
+        return v
+
+    @model_validator(mode="after")
+    def _rule(self) -> Condition:
+        if self.alpha != "adaptive":
+            if self.rule is not None or self.fixed_alpha is not None:
+                raise ValueError('rule and fixed_alpha belong to alpha = "adaptive"')
+        elif self.rule is None:
+            raise ValueError('alpha = "adaptive" needs a rule: complement, match or fixed')
+        elif (self.rule == "fixed") != (self.fixed_alpha is not None):
+            raise ValueError("an adaptive condition gives fixed_alpha exactly when its rule is fixed")
+        return self
+
+    @property
+    def adaptive(self) -> Adaptive | None:
+        if self.alpha != "adaptive":
+            return None
+        return Adaptive.model_construct(rule=self.rule, alpha=self.fixed_alpha)
+
+    @property
+    def level(self) -> float | str:
+        """The robot's alpha, or the adaptive level's label: the condition's alpha factor in analyses."""
+        a = self.adaptive
+        return float(self.alpha) if a is None else a.label
 
     @property
     def key(self) -> str:
-        return f"{self.road_length_m:g}m_a{self.alpha:g}"
+        a = self.adaptive
+        return f"{self.road_length_m:g}m_a{self.alpha:g}" if a is None else f"{self.road_length_m:g}m_{a.label}"
 
 
 class Conditions(_Strict):
     road_lengths_m: list[float] = Field(default=[100.0, 200.0], min_length=1)
     alphas: list[float] = Field(default=[0.0, 0.2, 0.4, 0.6, 0.8, 1.0], min_length=1)
+    adaptive: list[Adaptive] = Field(default=[], description="adaptive robots, each crossed with every road length")
 
     @field_validator("road_lengths_m")
     @classmethod
@@ -87,9 +152,50 @@ class Conditions(_Strict):
             raise ValueError("alphas repeat")
         return values
 
+    @field_validator("adaptive")
+    @classmethod
+    def _adaptive_distinct(cls, values: list[Adaptive]) -> list[Adaptive]:
+        labels = [a.label for a in values]
+        if len(set(labels)) != len(labels):
+            raise ValueError("adaptive conditions repeat")
+        return values
+
     def all(self) -> list[Condition]:
-        """The full factorial design, road length major."""
-        return [Condition(road_length_m=r, alpha=a) for r in self.road_lengths_m for a in self.alphas]
+        """The full factorial design, road length major; per road the fixed alphas, then the adaptive ones."""
+        out = []
+        for r in self.road_lengths_m:
+            out += [Condition(road_length_m=r, alpha=a) for a in self.alphas]
+            out += [Condition(road_length_m=r, alpha="adaptive", rule=a.rule, fixed_alpha=a.alpha)
+                    for a in self.adaptive]
+        return out
+
+    def levels(self) -> list[float | str]:
+        """The alpha factor's levels: the fixed alphas, then the adaptive labels."""
+        return [float(a) for a in self.alphas] + [a.label for a in self.adaptive]
+
+
+class Estimator(_Strict):
+    """The robot's online estimate of the human's selfishness alpha_H (server/planning/estimator.py)."""
+
+    grid: list[float] = Field(default=[i / 10 for i in range(11)], min_length=2,
+                              description="the alpha_H values of the posterior, increasing, in [0, 1]")
+    prior: list[float] | None = Field(None, description="prior weight of each grid value (None: uniform)")
+    beta: float = Field(5.0, gt=0, description="rationality of the Boltzmann likelihood [1/reward]")
+    update_every_ticks: int | None = Field(None, ge=1, le=50, description="simulation steps between updates "
+                                           "(None: one planner step)")
+    horizon_steps: int | None = Field(None, ge=1, le=10, description="planning horizon of Q (None: the planner's)")
+
+    @model_validator(mode="after")
+    def _grid(self) -> Estimator:
+        steps = zip(self.grid, self.grid[1:], strict=False)
+        if any(not 0.0 <= g <= 1.0 for g in self.grid) or any(b <= a for a, b in steps):
+            raise ValueError("estimator.grid must increase within [0, 1]")
+        if self.prior is not None:
+            if len(self.prior) != len(self.grid):
+                raise ValueError("estimator.prior needs one weight per grid value")
+            if any(p < 0 for p in self.prior) or sum(self.prior) <= 0:
+                raise ValueError("estimator.prior weights must be non-negative and not all 0")
+        return self
 
 
 class Schedule(_Strict):
@@ -211,6 +317,7 @@ class Protocol(_Strict):
     reward: Reward = Reward()
     planner: Planner = Planner()
     conditions: Conditions = Conditions()
+    estimator: Estimator = Estimator()
     schedule: Schedule = Schedule()
     start: StartState = StartState()
     trial: Trial = Trial()
@@ -230,10 +337,10 @@ class Protocol(_Strict):
                 f"schedule.practice_condition.road_length_m {pc.road_length_m:g} is not one of "
                 f"conditions.road_lengths_m {self.conditions.road_lengths_m}"
             )
-        if pc.alpha not in self.conditions.alphas:
+        if pc.level not in self.conditions.levels():
             raise ValueError(
-                f"schedule.practice_condition.alpha {pc.alpha:g} is not one of conditions.alphas "
-                f"{self.conditions.alphas}"
+                f"schedule.practice_condition.alpha {pc.level} is not one of the conditions' alpha levels "
+                f"{self.conditions.levels()}"
             )
         ids = [q.id for q in self.questionnaire]
         if len(set(ids)) != len(ids):

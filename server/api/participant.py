@@ -89,6 +89,21 @@ def participant_page(token: str, db: DbDep):
     return FileResponse(WEB_DIR / "participant" / "index.html", headers={"Cache-Control": "no-store"})
 
 
+def _human_alpha(raw: str | None, simulated: bool) -> float | None | str:
+    """The `human_alpha` query parameter: None when absent, the number, or why it is refused."""
+    if raw is None or raw == "":
+        return None
+    if not simulated:
+        return "human_alpha is for simulated participants only (with simulated=1)."
+    try:
+        value = float(raw)
+    except ValueError:
+        return "human_alpha must be a number in [0, 1]."
+    if not 0.0 <= value <= 1.0:
+        return "human_alpha must be a number in [0, 1]."
+    return value
+
+
 @router.get("/join/{study_token}", include_in_schema=False)
 def join(study_token: str, request: Request, db: DbDep):
     """A study-wide link: creates a participant (or finds the one with this external id)."""
@@ -104,6 +119,10 @@ def join(study_token: str, request: Request, db: DbDep):
         label = (request.query_params.get("label") or "").strip()[:200] or None
         # a bot piloting the study says so; the flag only ever removes a participant from the analysis
         simulated = request.query_params.get("simulated", "").lower() in ("1", "true", "yes")
+        # a simulated participant may say its own selfishness (docs/protocol.md, GET /join/{link})
+        human_alpha = _human_alpha(request.query_params.get("human_alpha"), simulated)
+        if isinstance(human_alpha, str):
+            return message_page("Link not valid", human_alpha, status_code=400)
         p = None
         if external_id:
             p = s.scalar(select(Participant).where(Participant.study_id == study.id,
@@ -117,7 +136,8 @@ def join(study_token: str, request: Request, db: DbDep):
                                 "address your browser showed on your first visit (it contains /p/ and a "
                                 "long code).", status_code=409)
         if p is None:
-            p = queries.create_participant(s, study, label=label, external_id=external_id, simulated=simulated)
+            p = queries.create_participant(s, study, label=label, external_id=external_id, simulated=simulated,
+                                           human_alpha=human_alpha)
             queries.log_event(s, p, "joined", "study-wide link")
         token = p.token
     response = RedirectResponse(f"/p/{token}", status_code=303)

@@ -198,7 +198,10 @@ class SessionBot:
 
     async def _join(self) -> str:
         try:
-            query = urlencode({"label": self.label, "simulated": "1"})
+            params = {"label": self.label, "simulated": "1"}
+            if self.human.alpha is not None:  # the collaborative model's own selfishness, recorded with it
+                params["human_alpha"] = repr(self.human.alpha)
+            query = urlencode(params)
             r = await self._request("GET", f"/join/{self.study_link}?{query}", None, follow_redirects=False)
         except ApiError as exc:
             raise BotError(f"joining the study failed: {exc}") from None

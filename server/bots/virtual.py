@@ -69,10 +69,27 @@ class HumanSpec:
         return make_driver(self.model, protocol, **self.params)
 
     @property
+    def alpha(self) -> float | None:
+        """The simulated human's own selfishness (the collaborative model's, default included); None for
+        the models that have none."""
+        if self.model != "collaborative":
+            return None
+        value = self.params.get("selfishness")
+        return float(value) if value is not None else float(_default_selfishness())
+
+    @property
     def key(self) -> str:
         """Canonical text of the model and its set parameters."""
         return json.dumps({"model": self.model, **{k: v for k, v in sorted(self.params.items()) if v is not None}},
                           sort_keys=True)
+
+
+def _default_selfishness() -> float:
+    import inspect
+
+    from server.bots.drivers import CollaborativeDriver
+
+    return inspect.signature(CollaborativeDriver.__init__).parameters["selfishness"].default
 
 
 def sub_seed(seed: int, stream: int) -> int:
@@ -148,7 +165,8 @@ def prepare(db: Database, protocol: Protocol | None, *, participants: int, human
                 raise VirtualStudyError(
                     f"this database already holds virtual participant {number} of seed {seed} with this human "
                     f"model and world; use another --seed or --db")
-            p = queries.create_participant(s, study, label=f"virtual:{human.model}", simulated=True)
+            p = queries.create_participant(s, study, label=f"virtual:{human.model}", simulated=True,
+                                           human_alpha=human.alpha)
             p.public_id = public_id
             s.flush()
             ids.append(p.id)
@@ -216,7 +234,7 @@ class _Worker:
                 spec = flow.current_spec(p)
                 trial_id = flow.begin_trial(s, p, planner_mode=protocol.planner.mode, world=self.world_kind,
                                             safety=protocol.planner.safety).id
-            robot = make_robot(protocol, spec.alpha)
+            robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive)
             result, ticks = play_trial(protocol, model, spec, world, driver, robot)
             with self.db.session() as s:
                 queries.add_ticks(s, trial_id, ticks)

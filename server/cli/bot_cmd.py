@@ -20,7 +20,8 @@ HumanOpt = Annotated[str, typer.Option(
 DelayOpt = Annotated[float | None, typer.Option("--delay-s", help="reaction delay, in s (default 0.3)")]
 NoiseOpt = Annotated[float | None, typer.Option("--noise", help="probability of a random action per tick (default 0)")]
 SelfishnessOpt = Annotated[float | None, typer.Option(
-    "--selfishness", help="collaborative: weight of its own reward, in [0, 1] (default 0.5)")]
+    "--human-alpha", "--selfishness", help="collaborative: the simulated human's own selfishness alpha_H, the "
+    "weight of its own reward, in [0, 1] (default 0.5); recorded with each simulated participant")]
 HorizonOpt = Annotated[int | None, typer.Option(
     "--horizon", help="selfish: planning horizon, in planner steps (default the protocol's)")]
 GapOpt = Annotated[float | None, typer.Option("--min-gap-m", help="gap: smallest gap it turns into, in m (default 8)")]

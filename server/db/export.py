@@ -96,6 +96,9 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("label", "string", "", "label given by the experimenter (empty if none)"),
         _c("external_id", "string", "", "crowdsourcing id, e.g. the Prolific PID (empty if none)"),
         _SIMULATED,
+        _c("human_alpha", "float", "", "a simulated participant's own selfishness: the weight its driver model "
+           "puts on its own reward (the collaborative model's alpha, the truth the robot's estimate is held to); "
+           "empty for people and other models"),
         _c("gender", "string", "", "self-reported gender, as answered (empty if not answered)"),
         _c("age", "integer", "years", "self-reported age"),
         _c("driving_licence", "boolean", "", "self-reported: holds a driving licence"),
@@ -119,6 +122,9 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("road_length_m", "float", "m", "condition: length of the road the cars must swap lanes on"),
         _c("alpha", "float", "", "condition: the robot's selfishness factor (1 = only its own reward, "
            "0 = only the human's)"),
+        _c("adaptive_rule", "string", "", "adaptive condition: the rule that sets the robot's alpha from its "
+           "estimate of the human's selfishness (complement: 1 - E[alpha_H], match: E[alpha_H], fixed: a "
+           "number); alpha is then the robot's alpha at the start; empty: a fixed alpha"),
         _c("seed", "integer", "", "seeds the planner's tie-breaking (and bots) in this trial"),
         _c("robot_colour", "string", "", "colour of the robot car (#rrggbb)"),
         _c("human_start_lane", "integer", "", "the human car's start lane (0 = right lane); the robot's goal"),
@@ -194,6 +200,15 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "action in that step (empty: no layer ran)"),
         _c("safety_rejected", "string", "", "robot actions the safety layer rejected in that step, joined by + "
            "(empty: none, or no layer ran)"),
+        _c("estimate_mean", "float", "", "the robot's estimate of the human's selfishness, E[alpha_H] under its "
+           "posterior, when it chose that step's action (never shown to the participant)"),
+        _c("estimate", "string", "", "that posterior: a JSON list of probabilities, one per value of the "
+           "protocol's estimator.grid, in order"),
+        _c("estimate_updated", "boolean", "", "the human's last step updated the estimate (once per planner "
+           "step while both cars are on the road)"),
+        _c("estimator_ms", "float", "ms", "wall time of the estimator at that step"),
+        _c("robot_alpha", "float", "", "the alpha the robot planned that step with (adaptive conditions: set "
+           "by the rule from the estimate)"),
     ),
     "events": (
         _STUDY, _PID,
@@ -353,7 +368,8 @@ def _participant_rows(conn: Connection, where) -> Iterable[dict]:
     for r in _mappings(conn.execute(q)):
         yield {
             "participant_id": r.public_id, "study_id": r.study_id, "label": r.label, "external_id": r.external_id,
-            "simulated": r.simulated, "gender": r.gender, "age": r.age, "driving_licence": r.driving_licence,
+            "simulated": r.simulated, "human_alpha": r.human_alpha, "gender": r.gender, "age": r.age,
+            "driving_licence": r.driving_licence,
             "consent_at": r.consent_at, "step": r.step, "current_trial_index": r.current_trial_index,
             "completed": r.completed_at is not None or r.step == "done", "completed_at": r.completed_at,
             "completion_code": r.completion_code, "created_at": r.created_at, "last_seen_at": r.last_seen_at,
@@ -372,7 +388,7 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
         yield {
             "trial_id": r.id, "study_id": r.study_id, "participant_id": r.public_id, "trial_index": r.index,
             "practice": r.practice, "simulated": r.simulated, "road_length_m": r.road_length_m, "alpha": r.alpha,
-            "seed": r.seed, "robot_colour": r.robot_colour,
+            "adaptive_rule": r.adaptive_rule, "seed": r.seed, "robot_colour": r.robot_colour,
             "human_start_lane": r.human_lane, "robot_start_lane": r.robot_lane,
             "human_goal_lane": r.robot_lane, "robot_goal_lane": r.human_lane,
             "human_start_speed_mps": r.human_speed_mps, "robot_start_speed_mps": r.robot_speed_mps,
@@ -413,7 +429,8 @@ def _tick_rows(conn: Connection, where) -> Iterable[dict]:
             "collision": r.collision, "world_collision": r.world_collision, "planner_value": r.planner_value,
             "planner_elapsed_ms": r.planner_elapsed_ms, "planner_exact": r.planner_exact,
             "planner_nodes": r.planner_nodes, "safety_override": r.safety_override,
-            "safety_rejected": r.safety_rejected,
+            "safety_rejected": r.safety_rejected, "estimate_mean": r.estimate_mean, "estimate": r.estimate,
+            "estimate_updated": r.estimate_updated, "estimator_ms": r.estimator_ms, "robot_alpha": r.robot_alpha,
         }
 
 

@@ -143,6 +143,8 @@ class Participant(Base):
     completion_code: Mapped[str | None] = mapped_column(String(64))
     completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     simulated: Mapped[bool] = mapped_column(Boolean, default=False)
+    # A simulated participant's own selfishness (the collaborative driver model's alpha); NULL otherwise.
+    human_alpha: Mapped[float | None] = mapped_column(Double)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     last_seen_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
 
@@ -168,7 +170,8 @@ class Trial(Base):
     index: Mapped[int] = mapped_column("index", Integer)  # 0 = first practice trial, as in the schedule
     practice: Mapped[bool] = mapped_column(Boolean)
     road_length_m: Mapped[float] = mapped_column(Double)
-    alpha: Mapped[float] = mapped_column(Double)
+    alpha: Mapped[float] = mapped_column(Double)  # adaptive: the robot's alpha at the start of the drive
+    adaptive_rule: Mapped[str | None] = mapped_column(String(16))  # complement / match / fixed; NULL: fixed alpha
     seed: Mapped[int] = mapped_column(BigInteger)
     robot_colour: Mapped[str] = mapped_column(String(32))
     human_lane: Mapped[int] = mapped_column(Integer)  # start lane; the robot's goal
@@ -230,6 +233,12 @@ class Tick(Base):
     planner_nodes: Mapped[int | None] = mapped_column(BigInteger)
     safety_override: Mapped[bool | None] = mapped_column(Boolean)  # the layer chose a non-optimal action
     safety_rejected: Mapped[str | None] = mapped_column(String(64))  # actions the layer rejected, e.g. "left+stay"
+    # The robot's estimate of the human's selfishness (server/planning/estimator.py), after this step's decision.
+    estimate_mean: Mapped[float | None] = mapped_column(Double)  # E[alpha_H]
+    estimate: Mapped[str | None] = mapped_column(Text)  # the posterior on the protocol's grid, JSON list
+    estimate_updated: Mapped[bool | None] = mapped_column(Boolean)  # this step's observation updated it
+    estimator_ms: Mapped[float | None] = mapped_column(Double)  # [ms] the estimator's cost at this tick
+    robot_alpha: Mapped[float | None] = mapped_column(Double)  # the alpha the robot planned with
 
 
 class Response(Base):

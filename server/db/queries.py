@@ -41,6 +41,7 @@ Admin page
 from __future__ import annotations
 
 import functools
+import json
 import math
 import secrets
 from collections.abc import Sequence
@@ -66,7 +67,7 @@ from server.db.models import (
 from server.sim.trial import OUTCOMES, TrialResult
 from server.sim.trial import Tick as SimTick
 from study_protocol.loader import protocol_from_json, protocol_hash, protocol_json
-from study_protocol.schedule import TrialSpec, schedule_for
+from study_protocol.schedule import TrialSpec, schedule_for, start_alpha
 from study_protocol.schema import Protocol, Question
 
 ANSWER_COLUMNS: tuple[str, ...] = ("q1", "q2")  # the protocol's first and second question, in order
@@ -159,14 +160,18 @@ def set_study_status(s: Session, study: Study, status: str) -> Study:
 
 # --- participants ------------------------------------------------------------------------------
 def create_participant(s: Session, study: Study, *, label: str | None = None, external_id: str | None = None,
-                       simulated: bool = False) -> Participant:
-    """A new participant with a fresh public id and access token."""
+                       simulated: bool = False, human_alpha: float | None = None) -> Participant:
+    """A new participant with a fresh public id and access token; `human_alpha`: a simulated
+    participant's own selfishness (its driver model's), recorded for the estimate's analysis."""
+    if human_alpha is not None and not (simulated and 0.0 <= human_alpha <= 1.0):
+        raise ValueError("human_alpha is a simulated participant's selfishness, in [0, 1]")
     if external_id is not None:
         if not external_id:
             raise ValueError("external id is empty")
         if participant_by_external_id(s, study, external_id) is not None:
             raise DuplicateParticipant(f"external id {external_id!r} already joined study {study.id}")
-    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated))
+    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated),
+                    human_alpha=None if human_alpha is None else float(human_alpha))
     s.add(p)
     s.flush()
     return p
@@ -259,7 +264,8 @@ def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planne
     s.execute(
         _insert(s, Trial).values(
             participant_id=participant.id, index=spec.index, practice=spec.practice,
-            road_length_m=float(spec.road_length_m), alpha=float(spec.alpha), seed=int(spec.seed),
+            road_length_m=float(spec.road_length_m), alpha=float(spec.alpha), adaptive_rule=spec.adaptive,
+            seed=int(spec.seed),
             robot_colour=spec.robot_colour, human_lane=int(spec.human_lane), robot_lane=int(spec.robot_lane),
             human_speed_mps=float(spec.human_speed_mps), robot_speed_mps=float(spec.robot_speed_mps),
             planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(),
@@ -297,7 +303,12 @@ def tick_row(trial_id: int, tick: SimTick) -> dict:
                planner_elapsed_ms=_opt_float(planner.get("elapsed_ms")),
                planner_exact=_opt_bool(planner.get("exact")), planner_nodes=_opt_int(planner.get("nodes")),
                safety_override=_opt_bool(planner.get("safety_override")),
-               safety_rejected=planner.get("safety_rejected"))
+               safety_rejected=planner.get("safety_rejected"),
+               estimate_mean=_opt_float(planner.get("estimate_mean")),
+               estimate=None if planner.get("estimate") is None else json.dumps(planner["estimate"]),
+               estimate_updated=_opt_bool(planner.get("estimate_updated")),
+               estimator_ms=_opt_float(planner.get("estimator_ms")),
+               robot_alpha=_opt_float(planner.get("robot_alpha")))
     return row
 
 
@@ -469,29 +480,33 @@ class ConditionCount:
     aborted: int
     collision_robot: int = 0  # collisions the robot caused, alone or with the human (server/sim/attribution.py)
     collision_human: int = 0  # collisions the human alone caused
+    adaptive_rule: str | None = None  # an adaptive condition's rule; alpha is then the robot's start alpha
 
 
 def condition_counts(s: Session, study: Study, *, include_practice: bool = False,
                      include_simulated: bool = False) -> list[ConditionCount]:
     """Trials per condition of the study's design (zero rows included), road length major."""
-    q = (select(Trial.road_length_m, Trial.alpha, func.count(), func.count(Trial.outcome),
+    q = (select(Trial.road_length_m, Trial.alpha, Trial.adaptive_rule, func.count(), func.count(Trial.outcome),
                 *(func.sum(case((Trial.outcome == o, 1), else_=0)) for o in ("completed", "collision", "timeout",
                                                                              "aborted")),
                 func.sum(case((Trial.collision_cause.in_(("robot", "both")), 1), else_=0)),
                 func.sum(case((Trial.collision_cause == "human", 1), else_=0)))
          .join(Participant).where(Participant.study_id == study.id)
-         .group_by(Trial.road_length_m, Trial.alpha))
+         .group_by(Trial.road_length_m, Trial.alpha, Trial.adaptive_rule))
     if not include_practice:
         q = q.where(Trial.practice.is_(False))
     if not include_simulated:
         q = q.where(Participant.simulated.is_(False))
-    found = {(r[0], r[1]): r[2:] for r in s.execute(q)}
+    found = {(r[0], r[1], r[2]): r[3:] for r in s.execute(q)}
     out = []
-    for cond in get_protocol(study).conditions.all():
-        c = found.pop((cond.road_length_m, cond.alpha), (0,) * 8)
-        out.append(ConditionCount(cond.road_length_m, cond.alpha, *(int(v or 0) for v in c)))
-    for (road, alpha), c in sorted(found.items()):  # e.g. the practice condition, if outside the design
-        out.append(ConditionCount(road, alpha, *(int(v or 0) for v in c)))
+    protocol = get_protocol(study)
+    for cond in protocol.conditions.all():
+        alpha = start_alpha(protocol, cond)
+        c = found.pop((cond.road_length_m, alpha, cond.rule), (0,) * 8)
+        out.append(ConditionCount(cond.road_length_m, alpha, *(int(v or 0) for v in c), adaptive_rule=cond.rule))
+    for (road, alpha, rule), c in sorted(found.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2] or "")):
+        # e.g. the practice condition, if outside the design
+        out.append(ConditionCount(road, alpha, *(int(v or 0) for v in c), adaptive_rule=rule))
     return out
 
 

@@ -10,13 +10,14 @@ from __future__ import annotations
 from server.planning.planner import MODES, PlannerParams, PlanResult, plan
 from server.planning.robot import PlannerRobot
 from server.sim.control import Controller
-from study_protocol.schema import Protocol
+from study_protocol.schema import Adaptive, Protocol
 
 __all__ = ["MODES", "PlanResult", "PlannerParams", "PlannerRobot", "make_robot", "plan"]
 
 
 def make_robot(protocol: Protocol, alpha: float, mode: str | None = None, seed: int = 0,
-               budget_s: float | None = None) -> Controller:
+               budget_s: float | None = None, adaptive: Adaptive | None = None) -> Controller:
     """The planner-driven robot; `mode` defaults to the protocol's (`planner.mode`), `budget_s`
-    (paper mode's time budget per call) to the protocol's `planner.budget_s`."""
-    return PlannerRobot(protocol, alpha, mode=mode, seed=seed, budget_s=budget_s)
+    (paper mode's time budget per call) to the protocol's `planner.budget_s`; `adaptive` (an adaptive
+    condition's rule) makes its alpha follow the estimate of the human's selfishness, from `alpha`."""
+    return PlannerRobot(protocol, alpha, mode=mode, seed=seed, budget_s=budget_s, adaptive=adaptive)

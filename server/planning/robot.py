@@ -1,16 +1,21 @@
 """The robot's driver: the collaborative planner, replanning at every simulation step, with the
-safety layer of server/planning/safety.py over its first action (the protocol's `planner.safety`)."""
+safety layer of server/planning/safety.py over its first action (the protocol's `planner.safety`),
+and the online estimate of the human's selfishness (server/planning/estimator.py), which an adaptive
+condition's rule turns into the robot's alpha."""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
 from server.planning import safety
-from server.planning.planner import MODES, PlannerParams, PlanResult, _choose, plan
+from server.planning.estimator import SelfishnessEstimator
+from server.planning.planner import MODES, PlannerParams, PlanResult, _choose, _on_road, plan
 from server.sim.control import Controller, Decision
 from server.sim.model import Action
 from server.sim.trial import Observation
-from study_protocol.schema import Protocol
+from study_protocol.schema import Adaptive, Protocol
 
 
 class PlannerRobot(Controller):
@@ -23,8 +28,10 @@ class PlannerRobot(Controller):
     name = "planner"
 
     def __init__(self, protocol: Protocol, alpha: float, mode: str | None = None, seed: int = 0,
-                 budget_s: float | None = None, safety_mode: str | None = None):
+                 budget_s: float | None = None, safety_mode: str | None = None, adaptive: Adaptive | None = None):
         self.params = PlannerParams.from_protocol(protocol)
+        self.estimator = SelfishnessEstimator(protocol, self.params.model)
+        self.adaptive = adaptive  # None: the robot keeps `alpha`; else the rule sets it from the estimate
         self.safety = safety_mode or protocol.planner.safety
         if self.safety not in safety.SAFETY_MODES:
             raise ValueError(f"unknown safety mode {self.safety!r}; expected one of {', '.join(safety.SAFETY_MODES)}")
@@ -33,13 +40,37 @@ class PlannerRobot(Controller):
         self.budget_s = self.params.budget_s if budget_s is None else budget_s
         if self.mode not in MODES:
             raise ValueError(f"unknown planner mode {self.mode!r}; expected one of {', '.join(MODES)}")
-        self.alpha = alpha
+        self.start_alpha = float(alpha)
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
+        self.estimator.reset()
+        self.alpha = self.start_alpha
+        self._last: Observation | None = None
+
+    def _estimate(self, obs: Observation) -> dict:
+        """Feed the human's last step to the estimate (while both cars are on the road), set an adaptive
+        robot's alpha from it, and the tick's record of both."""
+        start = time.perf_counter()
+        updated = False
+        last, self._last = self._last, obs
+        if last is not None and last.other is not None and obs.other is not None:
+            m = self.params.model
+            updated = self.estimator.observe(_on_road(m, last.other, "human"), _on_road(m, obs.other, "human"),
+                                             _on_road(m, last.me, "robot"), obs.other_goal, obs.my_goal)
+        if self.adaptive is not None:
+            self.alpha = self.adaptive.robot_alpha(self.estimator.mean)
+        rec = self.estimator.record(updated, (time.perf_counter() - start) * 1e3)
+        return {"estimate_mean": rec.mean, "estimate": rec.posterior, "estimate_updated": rec.updated,
+                "estimator_ms": rec.elapsed_ms, "robot_alpha": self.alpha}
 
     def act(self, obs: Observation) -> Decision:
+        estimate = self._estimate(obs)
+        decision = self._act(obs)
+        return Decision(decision.action, info={**decision.info, **estimate})
+
+    def _act(self, obs: Observation) -> Decision:
         if obs.other is None and self.params.model.lane(obs.me.x) == obs.my_goal:
             # Alone in its goal lane the robot drives on to the end of the road. The model pays the same
             # for any speed there and does not see the road's end, so its optimum is to crawl (a slow

@@ -291,7 +291,7 @@ class SessionWorker:
         world = self._world_for(protocol, cmd.world)
         trial = Trial(protocol, spec, world, model)
         budget = max(min(protocol.planner.budget_s, model.dt - TICK_RESERVE_S), 0.005)
-        robot = make_robot(protocol, spec.alpha, budget_s=budget)
+        robot = make_robot(protocol, spec.alpha, budget_s=budget, adaptive=spec.condition.adaptive)
         robot.reset(spec.seed)
         self.keys.release_all()
         self.paused = False

@@ -47,6 +47,11 @@ def run_scripted(protocol: Protocol, spec: TrialSpec, *, dawdle: bool = False) -
             ar = _towards(model, me.x, spec.robot_goal) if k > robot_delay and not dawdle else Action.STAY
             planner = {"value": rng.uniform(-20, 40), "exact": rng.random() < 0.9,
                        "elapsed_ms": rng.uniform(0.5, 190.0), "nodes": rng.randint(1, 10**6)}
+            weights = [rng.random() for _ in range(11)]
+            posterior = [w / sum(weights) for w in weights]
+            planner.update(estimate=posterior, estimate_mean=sum(p * i / 10 for i, p in enumerate(posterior)),
+                           estimate_updated=k % 5 == 1, estimator_ms=rng.uniform(0.0, 9.0),
+                           robot_alpha=rng.random())
         keys = KEYS[ah] if ah is not None else ""
         if ah is Action.ACCELERATE and k % 7 == 0:
             keys = "up+left"  # a chord the runtime resolves to one action

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import re
 from datetime import datetime
 from pathlib import Path
@@ -178,6 +179,10 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                 "planner_elapsed_ms": planner.get("elapsed_ms"), "planner_exact": planner.get("exact"),
                 "planner_nodes": planner.get("nodes"), "safety_override": planner.get("safety_override"),
                 "safety_rejected": planner.get("safety_rejected") or None,
+                "estimate_mean": planner.get("estimate_mean"),
+                "estimate": None if planner.get("estimate") is None else json.dumps(planner["estimate"]),
+                "estimate_updated": planner.get("estimate_updated"), "estimator_ms": planner.get("estimator_ms"),
+                "robot_alpha": planner.get("robot_alpha"),
             })
     assert len(ticks) == len(expected) > 19 * 10
     for got, want in zip(ticks, expected, strict=True):

@@ -14,6 +14,7 @@ from server.api.guards import DbId
 from server.db import queries
 from server.db.models import Event, Participant, Trial
 from server.runtime import flow
+from study_protocol.schedule import start_alpha
 
 router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRoute, dependencies=DOCUMENTED)
 
@@ -83,8 +84,8 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
                 completion_code=people[pp.participant_id].completion_code,
                 created_at=pp.created_at, last_seen_at=pp.last_seen_at,
             ) for pp in queries.participant_progress(s, study)]
-        design = {(c.road_length_m, c.alpha) for c in protocol.conditions.all()}
-        conditions = [ConditionRow(**asdict(c), in_design=(c.road_length_m, c.alpha) in design)
+        design = {(c.road_length_m, start_alpha(protocol, c), c.rule) for c in protocol.conditions.all()}
+        conditions = [ConditionRow(**asdict(c), in_design=(c.road_length_m, c.alpha, c.adaptive_rule) in design)
                       for c in queries.condition_counts(s, study, include_simulated=include_simulated)]
         exclusions: list[ExclusionRow] = []
         rules = protocol.exclusions

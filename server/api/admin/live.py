@@ -50,7 +50,8 @@ def live_sessions(admin: CurrentAdmin, request: Request) -> list[LiveRow]:
         rows.append(LiveRow(
             public_id=lt.participant_public_id, label=label, study_id=study_id, trial_id=lt.trial_id,
             trial_index=lt.spec.index, trials_total=p.schedule.practice_trials + p.schedule.trials,
-            practice=lt.spec.practice, road_length_m=lt.spec.road_length_m, alpha=lt.spec.alpha, state=lt.state,
+            practice=lt.spec.practice, road_length_m=lt.spec.road_length_m, alpha=lt.spec.alpha,
+            adaptive_rule=lt.spec.adaptive, state=lt.state,
             tick=frame.get("tick"), t_s=frame.get("t"), running_for_s=round(now - lt.started_at, 1),
             connected=lt.ws is not None, spectators=len(lt.spectators), lateness=_lateness(lt)))
     return rows

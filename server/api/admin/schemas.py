@@ -157,6 +157,7 @@ class ConditionRow(BaseModel):
     aborted: int
     collision_robot: int = 0  # collisions the robot caused (alone or with the human)
     collision_human: int = 0  # collisions the human alone caused
+    adaptive_rule: str | None = None  # an adaptive condition's rule (alpha: the robot's alpha at the start)
 
 
 class BalanceOut(BaseModel):
@@ -206,6 +207,7 @@ class LiveRow(BaseModel):
     practice: bool
     road_length_m: float
     alpha: float
+    adaptive_rule: str | None = None  # an adaptive condition's rule (alpha: the robot's alpha at the start)
     state: str
     tick: int | None
     t_s: float | None
@@ -233,6 +235,7 @@ class TrialRow(BaseModel):
     practice: bool
     road_length_m: float
     alpha: float
+    adaptive_rule: str | None = None  # an adaptive condition's rule (alpha: the robot's alpha at the start)
     robot_colour: str
     planner_mode: str
     world: str

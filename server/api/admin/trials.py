@@ -39,6 +39,7 @@ def _row(t: Trial, p: Participant, r: Response | None, protocol: Protocol) -> Tr
     return TrialRow(
         trial_id=t.id, study_id=p.study_id, public_id=p.public_id, label=p.label, simulated=p.simulated,
         index=t.index, practice=t.practice, road_length_m=t.road_length_m, alpha=t.alpha,
+        adaptive_rule=t.adaptive_rule,
         robot_colour=t.robot_colour, planner_mode=t.planner_mode, world=t.world, safety=t.safety,
         outcome=t.outcome, collision=t.collision, collision_cause=t.collision_cause,
         human_success=t.human_success, robot_success=t.robot_success,
