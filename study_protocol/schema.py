@@ -180,7 +180,7 @@ class Estimator(_Strict):
     grid: list[float] = Field(default=[i / 10 for i in range(11)], min_length=2,
                               description="the alpha_H values of the posterior, increasing, in [0, 1]")
     prior: list[float] | None = Field(None, description="prior weight of each grid value (None: uniform)")
-    beta: float = Field(5.0, gt=0, description="rationality of the Boltzmann likelihood [1/reward]")
+    beta: float = Field(20.0, gt=0, description="rationality of the Boltzmann likelihood [1/reward]")
     update_every_ticks: int | None = Field(None, ge=1, le=50, description="simulation steps between updates "
                                            "(None: one planner step)")
     horizon_steps: int | None = Field(None, ge=1, le=10, description="planning horizon of Q (None: the planner's)")

@@ -81,7 +81,7 @@ def test_a_fixed_rule_and_a_prior_set_the_start_alpha(tmp_path):
     conditions = ('[conditions]\nroad_lengths_m = [100.0, 200.0]\nalphas = [0.6]\n'
                   'adaptive = [{ rule = "fixed", alpha = 0.3 }, { rule = "complement" }]')
     path = _write(tmp_path, conditions)
-    text = path.read_text().replace("beta = 5.0", "beta = 5.0\nprior = [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0]")
+    text = path.read_text().replace("beta = 20.0", "beta = 20.0\nprior = [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 0]")
     path.write_text(text)
     p = load_protocol(path)
     assert p.conditions.levels() == [0.6, "adaptive-fixed-0.3", "adaptive-complement"]
@@ -96,6 +96,6 @@ def test_a_bad_estimator_grid_or_prior_is_refused(tmp_path):
     path.write_text(good.replace("grid = [0.0, 0.1,", "grid = [0.1, 0.0,"))
     with pytest.raises(ProtocolError, match="grid"):
         load_protocol(path)
-    path.write_text(good.replace("beta = 5.0", "beta = 5.0\nprior = [1, 2]"))
+    path.write_text(good.replace("beta = 20.0", "beta = 20.0\nprior = [1, 2]"))
     with pytest.raises(ProtocolError, match="prior"):
         load_protocol(path)
