@@ -66,6 +66,8 @@ class Frame:
     trial_id: int
     data: dict  # the `frame` message of docs/protocol.md, without "type"
     lateness_ms: float  # actual minus scheduled start of this tick
+    # the robot's estimate of the participant's selfishness (mean, posterior, grid): for spectators only
+    estimate: dict | None = None
 
 
 @dataclass(frozen=True)

@@ -207,7 +207,8 @@ class SessionManager:
                     self.timing.add(msg.lateness_ms, lt.protocol.dynamics.dt_s)
                 if msg.data["tick"] > 0 and lt.state == "countdown":
                     lt.state = "running"
-                await self._send(lt, {"type": "frame", **msg.data})
+                await self._send(lt, {"type": "frame", **msg.data},
+                                 spectators_only=None if msg.estimate is None else {"estimate": msg.estimate})
             elif isinstance(msg, m.Countdown):
                 await self._send(lt, {"type": "countdown", "seconds": msg.seconds})
             elif isinstance(msg, m.TrialEnded):
@@ -242,11 +243,14 @@ class SessionManager:
         for spectator in list(lt.spectators):
             await _close(spectator, 1000, "trial over")
 
-    async def _send(self, lt: LiveTrial, msg: dict) -> None:
+    async def _send(self, lt: LiveTrial, msg: dict, spectators_only: dict | None = None) -> None:
+        """`msg` to the participant and the spectators; `spectators_only` adds fields the participant
+        never sees (the robot's estimate of their selfishness)."""
         if lt.ws is not None:
             await _send(lt.ws, lt.send_lock, msg)
+        seen = msg if spectators_only is None else {**msg, **spectators_only}
         for spectator in list(lt.spectators):
-            if not await _send(spectator, None, msg):
+            if not await _send(spectator, None, seen):
                 lt.spectators.discard(spectator)
 
     async def close(self) -> None:

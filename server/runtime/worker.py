@@ -66,6 +66,15 @@ def frame_data(model: TaskModel, tick: Tick, robot_goal: int, road_length_m: flo
     }
 
 
+def estimate_data(protocol, info: dict | None) -> dict | None:
+    """The spectators' `estimate` of a frame (docs/protocol.md): the robot's posterior over the
+    participant's selfishness after this tick's decision. Never sent to the participant."""
+    if not info or info.get("estimate") is None:
+        return None
+    return {"mean": round(float(info["estimate_mean"]), 4), "posterior": [round(float(p), 4) for p in info["estimate"]],
+            "grid": list(protocol.estimator.grid), "robot_alpha": info.get("robot_alpha")}
+
+
 class TickWriter:
     """The worker's storage, off the 5 Hz loop: `add` hands a tick over and returns at once; a
     thread stores what was handed over at least every `every_s` (one transaction per batch) and
@@ -327,7 +336,8 @@ class SessionWorker:
                                   keys=keys, planner=info)
                 self.writer.add(cmd.trial_id, tick)  # never waits on the database
                 self.conn.send(m.Frame(cmd.trial_id, frame_data(model, tick, spec.robot_goal,
-                                                                 spec.road_length_m), late_ms))
+                                                                 spec.road_length_m), late_ms,
+                                       estimate_data(protocol, info)))
                 if self.writer.backlog_s() > STORE_BOUND_S:
                     raise _StorageStalled()
             result = trial.result()

@@ -646,3 +646,67 @@ export class RoadView {
     ctx.fillText(text, left + padX, mid);
   }
 }
+
+/**
+ * The robot's estimate of the participant's selfishness alpha_H (admin views only, never the
+ * participant's page): a small bar plot of the posterior on its grid, with the mean marked.
+ * draw(grid, posterior, mean, robotAlpha) redraws it; `metrics` (and data-* attributes) say what
+ * was drawn.
+ */
+export class EstimatePlot {
+  constructor(canvas) {
+    this.canvas = canvas;
+    this.metrics = null;
+  }
+
+  draw(grid, posterior, mean, robotAlpha = null) {
+    const c = this.canvas;
+    const ctx = c.getContext("2d");
+    const w = c.width, h = c.height;
+    ctx.clearRect(0, 0, w, h);
+    ctx.fillStyle = "#1b1f24";
+    ctx.fillRect(0, 0, w, h);
+    if (!grid || !posterior || posterior.length !== grid.length) {
+      this.metrics = null;
+      c.dataset.mean = "";
+      return null;
+    }
+    const pad = 18, base = h - pad, top = 14;
+    const peak = Math.max(...posterior, 1e-9);
+    const xOf = (a) => pad + a * (w - 2 * pad);
+    const barW = Math.max(((w - 2 * pad) / Math.max(grid.length - 1, 1)) * 0.7, 2);
+    ctx.fillStyle = "#4e9ad6";
+    posterior.forEach((p, i) => {
+      const bh = (p / peak) * (base - top);
+      ctx.fillRect(xOf(grid[i]) - barW / 2, base - bh, barW, bh);
+    });
+    ctx.strokeStyle = "#f2f2f2";
+    ctx.lineWidth = 2;
+    ctx.beginPath();
+    ctx.moveTo(xOf(mean), top - 4);
+    ctx.lineTo(xOf(mean), base);
+    ctx.stroke();
+    if (robotAlpha != null) {
+      ctx.strokeStyle = "#e0a030";
+      ctx.setLineDash([4, 3]);
+      ctx.beginPath();
+      ctx.moveTo(xOf(robotAlpha), top - 4);
+      ctx.lineTo(xOf(robotAlpha), base);
+      ctx.stroke();
+      ctx.setLineDash([]);
+    }
+    ctx.fillStyle = "#c8ccd0";
+    ctx.font = "11px sans-serif";
+    ctx.textAlign = "center";
+    ctx.fillText("0", xOf(0), h - 4);
+    ctx.fillText("αH", xOf(0.5), h - 4);
+    ctx.fillText("1", xOf(1), h - 4);
+    ctx.textAlign = "left";
+    ctx.fillText(`E[αH] ${mean.toFixed(2)}`, pad, 11);
+    this.metrics = { mean, peak, bars: posterior.length, robotAlpha };
+    c.dataset.mean = mean.toFixed(4);
+    c.dataset.bars = String(posterior.length);
+    c.dataset.robotAlpha = robotAlpha == null ? "" : String(robotAlpha);
+    return this.metrics;
+  }
+}

@@ -271,6 +271,7 @@ class ReplayConfig(BaseModel):
     human: dict
     robot: dict
     tick_s: float
+    estimator_grid: list[float] = []  # the alpha_H values of ticks["estimate"] (the robot's posterior)
 
 
 class TrialDetailOut(BaseModel):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from typing import Literal
 
 from fastapi import APIRouter, Query, Request
@@ -21,7 +22,7 @@ router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRout
 
 TICK_COLUMNS = ("tick", "t", "human_y", "human_x", "human_v", "human_lane", "robot_y", "robot_x", "robot_v",
                 "robot_lane", "human_action", "robot_action", "keys", "human_reward", "robot_reward", "collision",
-                "planner_elapsed_ms", "safety_override", "safety_rejected")
+                "planner_elapsed_ms", "safety_override", "safety_rejected", "estimate_mean", "robot_alpha")
 
 
 def _answers(protocol: Protocol, response: Response | None) -> list[AnswerOut]:
@@ -118,7 +119,10 @@ def trial_detail(trial_id: DbId, admin: CurrentAdmin, request: Request) -> Trial
         human={"colour": protocol.start.human_colour, "goal_lane": t.robot_lane},
         robot={"colour": t.robot_colour, "goal_lane": t.human_lane},
         tick_s=protocol.dynamics.dt_s)
-    columns = {c: [getattr(k, c) for k in ticks] for c in TICK_COLUMNS}
+    columns: dict[str, list] = {c: [getattr(k, c) for k in ticks] for c in TICK_COLUMNS}
+    # the robot's posterior over alpha_H per tick, on the protocol's grid (docs/task_model.md)
+    columns["estimate"] = [None if k.estimate is None else json.loads(k.estimate) for k in ticks]
+    config.estimator_grid = list(protocol.estimator.grid)
     event_rows = [{"kind": k, "detail": d, "at": at.isoformat()} for k, d, at in events]
     if reason is not None:
         event_rows.append({"kind": "abort_reason", "detail": reason, "at": (t.ended_at or t.started_at).isoformat()})

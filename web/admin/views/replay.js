@@ -1,7 +1,7 @@
 // Replay of a stored trial from its ticks, drawn with the participant page's renderer: play, pause,
 // scrub, speed; beside it the trial's outcome, the participant's answers and the trial's events.
 
-import { RoadView, framesAtTime } from "/web/common/road.js";
+import { EstimatePlot, RoadView, framesAtTime } from "/web/common/road.js";
 import { get } from "../api.js";
 import { badge, fill, h, kv, num, outcomeBadge, shortId, when, yesNo } from "../dom.js";
 
@@ -57,6 +57,10 @@ export async function render(root, [trialId], ctx) {
     h("option", { value: "robot" }, "Follow the robot"),
     h("option", { value: "whole" }, "Whole road"));
   const tickInfo = h("div", { id: "replay-tick" });
+  // the robot's estimate of the participant's selfishness at the shown tick (never shown to them)
+  const estimateCanvas = h("canvas", { id: "replay-estimate", class: "estimate-plot", width: 220, height: 110,
+    role: "img", "aria-label": "The robot's estimate of the participant's selfishness" });
+  const estimate = new EstimatePlot(estimateCanvas);
   const view = new RoadView(canvas, d.config);
 
   const answers = t.answers.length
@@ -91,6 +95,8 @@ export async function render(root, [trialId], ctx) {
           ["Started", when(t.started_at, true)],
         ])),
         h("div", { class: "panel" }, h("h2", {}, "At this tick"), tickInfo),
+        h("div", { class: "panel" }, h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
+          h("p", { class: "muted small" }, "posterior over αH; white: its mean, orange dashed: the robot's α")),
         h("div", { class: "panel" }, h("h2", {}, "Events"),
           d.events.length
             ? h("ul", { class: "small" }, d.events.map((e) => h("li", {}, `${when(e.at, true)} `, h("strong", {}, e.kind), e.detail ? `: ${e.detail}` : "")))
@@ -119,7 +125,10 @@ export async function render(root, [trialId], ctx) {
       ["Reward", `${num(k.human_reward[i], 2)} / ${num(k.robot_reward[i], 2)}`],
       ["Collision", k.collision[i] ? badge("collision", "bad") : "no"],
       ["Planner time", k.planner_elapsed_ms[i] == null ? "–" : `${num(k.planner_elapsed_ms[i], 1)} ms`],
+      ["Estimate E[αH] / robot α", `${k.estimate_mean?.[i] == null ? "–" : num(k.estimate_mean[i], 2)} / ${k.robot_alpha?.[i] == null ? "–" : num(k.robot_alpha[i], 2)}`],
     ]));
+    const post = k.estimate?.[i];
+    if (post) estimate.draw(d.config.estimator_grid, post, k.estimate_mean[i], k.robot_alpha?.[i] ?? null);
   }
 
   let shownTick = -1;

@@ -2,7 +2,7 @@
 // countdown, paused), drawn with the participant page's renderer. Between trials it waits and
 // reconnects when the participant's next trial starts.
 
-import { FrameBuffer, RoadView } from "/web/common/road.js";
+import { EstimatePlot, FrameBuffer, RoadView } from "/web/common/road.js";
 import { get } from "../api.js";
 import { badge, fill, h, kv, num, shortId } from "../dom.js";
 import { latenessText } from "./live.js";
@@ -21,6 +21,10 @@ export function render(root, [publicId]) {
     h("option", { value: "whole" }, "Whole road"),
   );
   const info = h("div", { id: "spectator-info" });
+  // the robot's estimate of the participant's selfishness: sent to spectators only, with each frame
+  const estimateCanvas = h("canvas", { id: "spectator-estimate", class: "estimate-plot", width: 220, height: 110,
+    role: "img", "aria-label": "The robot's estimate of the participant's selfishness" });
+  const estimate = new EstimatePlot(estimateCanvas);
   const state = { ws: null, stopped: false, hello: null, timer: null, lastFrame: null, messages: 0 };
   const view = new RoadView(canvas, null);
   let buffer = new FrameBuffer(0.2);
@@ -31,7 +35,9 @@ export function render(root, [publicId]) {
       h("div", { class: "actions" }, h("a", { class: "btn", href: "#/live" }, "All live sessions"))),
     h("div", { class: "viewer" },
       h("section", { class: "panel" }, h("h2", {}, "Session"), info,
-        h("div", { class: "controls" }, h("label", { class: "field" }, h("span", {}, "Camera"), camera))),
+        h("div", { class: "controls" }, h("label", { class: "field" }, h("span", {}, "Camera"), camera)),
+        h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
+        h("p", { class: "muted small" }, "posterior over αH; white: its mean, orange dashed: the robot's α")),
       h("div", { class: "stage" }, canvas, hud, overlay)),
   );
 
@@ -74,6 +80,7 @@ export function render(root, [publicId]) {
       } else if (msg.type === "frame") {
         buffer.push(msg);
         state.lastFrame = msg;
+        if (msg.estimate) estimate.draw(msg.estimate.grid, msg.estimate.posterior, msg.estimate.mean, msg.estimate.robot_alpha);
         if (msg.tick > 0) say("");
       } else if (msg.type === "countdown") {
         say(String(msg.seconds), true);
