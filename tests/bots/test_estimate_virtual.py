@@ -128,3 +128,18 @@ def test_the_export_carries_the_estimate_and_the_truth(study, tmp_path):
         json.loads((out / "datapackage.json").read_text()))
     for col in ("estimate_mean", "human_alpha", "adaptive_rule"):
         assert col in book
+    # the analysis reads them: estimate against truth, the trajectory, the adaptive levels beside the fixed
+    from analysis.estimate import by_level, trajectory, versus_truth
+    from analysis.load import export_protocol, load_export
+
+    data = load_export(out)
+    vs = versus_truth(data.participants, data.ticks)
+    assert list(vs["human_alpha"]) == list(TRUTHS) and (vs["within"] >= 0.7).all()
+    assert list(vs["estimate_mean"]) == sorted(vs["estimate_mean"])
+    tid = data.trials["trial_id"].iloc[0]
+    path = trajectory(data.ticks, tid)
+    assert len(path) > 5 and path["t_s"].is_monotonic_increasing and path["estimate_mean"].between(0, 1).all()
+    table = by_level(export_protocol(out)[0], data.trials)
+    assert list(table["level"]) == [0.0, 1.0, "adaptive-complement", "adaptive-match"]
+    assert table["n_trials"].sum() == len(data.trials) and (table["n_trials"] > 0).all()
+
