@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from analysis import estimate
 from analysis import figures as fg
 from analysis import text as tx
 from analysis.exclusions import AnalysedStudy
@@ -52,6 +53,9 @@ class ReportContent:
     level: float
     protocol_source: str = ""
     warnings: list[str] = field(default_factory=list)
+    # the robot's estimate of the participant's selfishness (analysis/estimate.py); None without it
+    by_level: pd.DataFrame | None = None
+    versus_truth: pd.DataFrame | None = None
 
 
 def simulated_only(study: AnalysedStudy) -> int:
@@ -91,6 +95,8 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
                  trajectories: list[tuple[str, int]] | None = None, level: float = SIGNIFICANCE_LEVEL,
                  protocol_source: str = "") -> ReportContent:
     trials = study.trials
+    adaptive = _adaptive_mask(trials)
+    all_trials, trials = trials, trials[~adaptive]  # the per-alpha tables: fixed alphas; levels: all
     chosen = default_trajectories(study, protocol) if trajectories is None else list(trajectories)
     content = ReportContent(
         by_alpha=by_alpha(protocol, trials), failure_rate=failure_rate(protocol, trials),
@@ -98,8 +104,49 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
         cross_check=cross_check(trials, study.ticks), trajectories=chosen, compare=compare, level=level,
         protocol_source=protocol_source,
     )
+    if "estimate_mean" in study.ticks.columns and study.ticks["estimate_mean"].notna().any():
+        content.by_level = estimate.by_level(protocol, all_trials)
+        if "human_alpha" in study.participants.columns:
+            vs = estimate.versus_truth(study.participants, study.ticks)
+            content.versus_truth = vs if len(vs) else None
     content.stats["meta"] = _meta(study, protocol, content)
     return content
+
+
+def _adaptive_mask(trials: pd.DataFrame) -> pd.Series:
+    """Trials of adaptive conditions (their robot's alpha followed the estimate)."""
+    if "adaptive_rule" not in trials.columns:
+        return pd.Series(False, index=trials.index)
+    rule = trials["adaptive_rule"]
+    return rule.notna() & (rule.astype(str) != "")
+
+
+def _levels_html(content: ReportContent) -> str:
+    """The section of the robot's estimate: measures per alpha level (adaptive ones beside the fixed
+    alphas) and, for simulated participants of known alpha_H, the estimate against the truth."""
+    parts = ["<h2 id=\"estimate\">The robot's estimate of the participant's selfishness</h2>"]
+    rows = []
+    for _, r in content.by_level.iterrows():
+        level = r["level"] if isinstance(r["level"], str) else f"{float(r['level']):g}"
+        rows.append([level, str(r["n_trials"]), _mse(r["human_reward_mean"], r["human_reward_se"]),
+                     _mse(r["robot_reward_mean"], r["robot_reward_se"]),
+                     _mse(r["human_merge_time_mean_s"], r["human_merge_time_se_s"], " s"),
+                     _mse(r["robot_merge_time_mean_s"], r["robot_merge_time_se_s"], " s"),
+                     str(r["collision"])])
+    parts.append(_table(["α level", "trials", "human reward", "robot reward", "human merge time",
+                         "robot merge time", "collisions"], rows, cls="by-level"))
+    parts.append('<p class="note">Every analysed trial per alpha level: the fixed alphas, then the adaptive '
+                 "robots, whose alpha followed the estimate by their rule (adaptive trials are left out of the "
+                 "per-alpha tables above). Mean ± SE over trials.</p>")
+    if content.versus_truth is not None:
+        rows = [[f"{r['human_alpha']:g}", str(r["n_drives"]), f"{r['estimate_mean']:.2f}",
+                 "–" if r["estimate_sd"] is None or pd.isna(r["estimate_sd"]) else f"{r['estimate_sd']:.2f}",
+                 f"{100 * r['within']:.0f} %"] for _, r in content.versus_truth.iterrows()]
+        parts.append(_table(["true αH", "drives", f"mean E[αH] at {estimate.AT_S:g} s", "SD",
+                             f"within {estimate.WITHIN:g}"], rows, cls="estimate-truth"))
+        parts.append('<p class="note">Simulated participants of known selfishness (their driver model\'s '
+                     "alpha): the robot's estimate after 5 s of each drive.</p>")
+    return "".join(parts)
 
 
 def _meta(study: AnalysedStudy, protocol: Protocol, content: ReportContent) -> dict:
@@ -484,6 +531,9 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
                  "times rest on the successful trials (and participants) in brackets.</p>")
     for n in condition_notes(pooled, ALL):
         parts.append(f'<p class="note">{_e(n)}</p>')
+
+    if content.by_level is not None:
+        parts.append(_levels_html(content))
 
     parts.append("<h2 id=\"failure\">Failure rate</h2>")
     parts.append(_failure_table(content.failure_rate[content.failure_rate["road_length_m"] == ALL]))

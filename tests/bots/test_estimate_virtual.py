@@ -142,4 +142,13 @@ def test_the_export_carries_the_estimate_and_the_truth(study, tmp_path):
     table = by_level(export_protocol(out)[0], data.trials)
     assert list(table["level"]) == [0.0, 1.0, "adaptive-complement", "adaptive-match"]
     assert table["n_trials"].sum() == len(data.trials) and (table["n_trials"] > 0).all()
+    # and the report shows them beside the paper's tables
+    from analysis.exclusions import apply_exclusions
+    from analysis.report import write_report
+
+    protocol = export_protocol(out)[0]
+    write_report(apply_exclusions(data, protocol, include_simulated=True), protocol, tmp_path / "report")
+    html = next((tmp_path / "report").glob("*.html")).read_text()
+    assert "The robot's estimate of the participant's selfishness" in html
+    assert "adaptive-complement" in html and "true αH" in html
 
