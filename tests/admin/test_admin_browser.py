@@ -122,6 +122,11 @@ def test_an_experimenter_runs_a_study_from_the_browser(tmp_path, browser):
             row.click()
             page.wait_for_function("document.querySelector('#spectator-hud')?.textContent.startsWith('t ')",
                                    timeout=30_000)
+            # the robot's estimate of the participant's selfishness, plotted beside the road (spectators only)
+            page.wait_for_function("document.querySelector('#spectator-estimate')?.dataset.bars === '11'",
+                                   timeout=30_000)
+            mean = float(page.get_attribute("#spectator-estimate", "data-mean"))
+            assert 0.0 <= mean <= 1.0
             page.screenshot(path=str(shots / "spectator.png"))
             out, _ = bot.communicate(timeout=180)
         finally:
@@ -159,6 +164,9 @@ def test_an_experimenter_runs_a_study_from_the_browser(tmp_path, browser):
         page.eval_on_selector("#replay-scrub", "el => { el.value = el.max / 2; el.dispatchEvent(new Event('input')); }")
         page.wait_for_function(f"document.querySelector('#replay-time').textContent !== {paused!r}")
         assert page.inner_text("#replay-hud").startswith("t ")
+        page.wait_for_function("document.querySelector('#replay-estimate')?.dataset.bars === '11'")
+        assert 0.0 <= float(page.get_attribute("#replay-estimate", "data-mean")) <= 1.0
+        assert "Estimate E[αH] / robot α" in page.inner_text("#replay-tick")
         page.screenshot(path=str(shots / "replay.png"))
 
         # the export: a zip of the tidy tables and the codebook
