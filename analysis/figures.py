@@ -158,3 +158,27 @@ def trajectory_figure(traces: dict[str, AgentTrace], lane_width_m: float, lanes:
     for ax in (ax_x, ax_v):
         ax.grid(alpha=0.3)
     return fig
+
+
+def estimate_figure(paths: list[tuple[str, pd.DataFrame]], title: str) -> Figure:
+    """The robot's estimate E[alpha_H] over drives (one line each, labelled), from
+    analysis.estimate.trajectory; the robot's alpha dashed where it followed the estimate."""
+    fig = Figure(figsize=(7.0, 3.4))
+    ax = fig.add_subplot(1, 1, 1)
+    if not paths:
+        _no_data(ax)
+    for i, (label, path) in enumerate(paths):
+        colour = f"C{i % 10}"
+        ax.plot(path["t_s"], path["estimate_mean"], color=colour, label=label)
+        alpha = path["robot_alpha"].to_numpy(dtype=float)
+        if len(alpha) and np.nanmax(alpha) - np.nanmin(alpha) > 1e-9:
+            ax.plot(path["t_s"], alpha, color=colour, linestyle="--", linewidth=1)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("E[α_H]")
+    ax.set_title(title, fontsize=10)
+    if paths:
+        ax.legend(fontsize=8, loc="best")
+    ax.grid(alpha=0.3)
+    return fig
+

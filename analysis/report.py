@@ -113,6 +113,20 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
     return content
 
 
+def _estimate_paths(study: AnalysedStudy) -> list[tuple[str, pd.DataFrame]]:
+    """E[alpha_H] over the first drive (with an estimate) of each alpha level."""
+    lv = estimate.levels(study.trials)
+    out = []
+    for level in dict.fromkeys(lv):
+        for _, tr in study.trials[lv == level].iterrows():
+            path = estimate.trajectory(study.ticks, tr["trial_id"]) if "trial_id" in study.trials.columns else []
+            if len(path):
+                name = level if isinstance(level, str) else f"α {float(level):g}"
+                out.append((f"{name} (participant {str(tr['participant_id'])[:8]}, trial {tr['trial_index']})", path))
+                break
+    return out
+
+
 def _adaptive_mask(trials: pd.DataFrame) -> pd.Series:
     """Trials of adaptive conditions (their robot's alpha followed the estimate)."""
     if "adaptive_rule" not in trials.columns:
@@ -242,7 +256,12 @@ def _road_title(road: str) -> str:
 def _make_figures(study: AnalysedStudy, protocol: Protocol, content: ReportContent, fig_dir: Path
                   ) -> dict[str, list[fg.SavedFigure]]:
     """Figures grouped by report section."""
-    out: dict[str, list[fg.SavedFigure]] = {"measures": [], "failure": [], "answers": [], "trajectories": []}
+    out: dict[str, list[fg.SavedFigure]] = {"measures": [], "failure": [], "answers": [], "trajectories": [],
+                                            "estimate": []}
+    if content.by_level is not None:
+        t = "The robot's estimate of the participant's selfishness over a drive (first drive per α level)"
+        out["estimate"].append(fg.save(fg.estimate_figure(_estimate_paths(study), t), fig_dir,
+                                       "estimate_trajectories", t))
     roads = list(dict.fromkeys(content.by_alpha["road_length_m"]))
     for road in roads:
         block = content.by_alpha[content.by_alpha["road_length_m"] == road]
@@ -534,6 +553,7 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
 
     if content.by_level is not None:
         parts.append(_levels_html(content))
+        parts.append('<div class="figs">' + "".join(_img(f) for f in figs["estimate"]) + "</div>")
 
     parts.append("<h2 id=\"failure\">Failure rate</h2>")
     parts.append(_failure_table(content.failure_rate[content.failure_rate["road_length_m"] == ALL]))

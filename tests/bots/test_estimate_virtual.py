@@ -151,4 +151,6 @@ def test_the_export_carries_the_estimate_and_the_truth(study, tmp_path):
     html = next((tmp_path / "report").glob("*.html")).read_text()
     assert "The robot's estimate of the participant's selfishness" in html
     assert "adaptive-complement" in html and "true αH" in html
+    assert (tmp_path / "report" / "figures" / "estimate_trajectories.png").stat().st_size > 0
+    assert "over a drive" in html
 
