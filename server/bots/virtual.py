@@ -74,10 +74,27 @@ class HumanSpec:
         return make_driver(self.model, protocol, **self.params)
 
     @property
+    def alpha(self) -> float | None:
+        """The simulated human's own selfishness (the collaborative model's, default included); None for
+        the models that have none."""
+        if self.model != "collaborative":
+            return None
+        value = self.params.get("selfishness")
+        return float(value) if value is not None else float(_default_selfishness())
+
+    @property
     def key(self) -> str:
         """Canonical text of the model and its set parameters."""
         return json.dumps({"model": self.model, **{k: v for k, v in sorted(self.params.items()) if v is not None}},
                           sort_keys=True)
+
+
+def _default_selfishness() -> float:
+    import inspect
+
+    from server.bots.drivers import CollaborativeDriver
+
+    return inspect.signature(CollaborativeDriver.__init__).parameters["selfishness"].default
 
 
 def sub_seed(seed: int, stream: int) -> int:
@@ -153,7 +170,8 @@ def prepare(db: Database, protocol: Protocol | None, *, participants: int, human
                 raise VirtualStudyError(
                     f"this database already holds virtual participant {number} of seed {seed} with this human "
                     f"model and world; use another --seed or --db")
-            p = queries.create_participant(s, study, label=f"virtual:{human.model}", simulated=True)
+            p = queries.create_participant(s, study, label=f"virtual:{human.model}", simulated=True,
+                                           human_alpha=human.alpha)
             p.public_id = public_id
             s.flush()
             ids.append(p.id)
@@ -183,7 +201,8 @@ def simulate_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world:
     """Drive one trial and answer its questions; touches no database."""
     from server.planning import make_robot
 
-    result, ticks = play_trial(protocol, model, spec, world, driver, make_robot(protocol, spec.alpha))
+    robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive)
+    result, ticks = play_trial(protocol, model, spec, world, driver, robot)
     answers = response.answer(model, protocol.questionnaire, track_of(ticks), spec.human_goal, spec.robot_goal,
                               result.collision, np.random.default_rng(sub_seed(spec.seed, RESPONSE_STREAM)))
     return TrialRecord(spec.index, result, ticks, answers)

@@ -282,7 +282,8 @@ class SessionManager:
                     self.timing.add(msg.lateness_ms, lt.protocol.dynamics.dt_s)
                 if msg.data["tick"] > 0 and lt.state == "countdown":
                     lt.state = "running"
-                await self._send(lt, {"type": "frame", **msg.data})
+                await self._send(lt, {"type": "frame", **msg.data},
+                                 spectators_only=None if msg.estimate is None else {"estimate": msg.estimate})
             elif isinstance(msg, m.Countdown):
                 await self._send(lt, {"type": "countdown", "seconds": msg.seconds})
             elif isinstance(msg, m.TrialEnded):
@@ -325,11 +326,14 @@ class SessionManager:
             await self.bus.send(node, {"kind": "end", "pid": lt.participant_public_id})
         lt.remote_watchers.clear()
 
-    async def _send(self, lt: LiveTrial, msg: dict) -> None:
+    async def _send(self, lt: LiveTrial, msg: dict, spectators_only: dict | None = None) -> None:
+        """`msg` to the participant and the spectators; `spectators_only` adds fields the participant
+        never sees (the robot's estimate of their selfishness)."""
         if lt.ws is not None:
             await _send(lt.ws, lt.send_lock, msg)
+        seen = msg if spectators_only is None else {**msg, **spectators_only}
         for spectator in list(lt.spectators):
-            if not await _send(spectator, None, msg):
+            if not await _send(spectator, None, seen):
                 lt.spectators.discard(spectator)
         if lt.remote_watchers:
             now = time.monotonic()
@@ -337,7 +341,7 @@ class SessionManager:
                 if until < now:  # its spectator left (no renewal): stop sending
                     lt.remote_watchers.pop(node, None)
                 else:
-                    await self.bus.send(node, {"kind": "msg", "pid": lt.participant_public_id, "msg": msg})
+                    await self.bus.send(node, {"kind": "msg", "pid": lt.participant_public_id, "msg": seen})
 
     # --- spectators on other nodes (the bus) --------------------------------------------------------
     def find(self, public_id: str) -> LiveTrial | None:

@@ -160,6 +160,7 @@ class ConditionRow(BaseModel):
     aborted: int
     collision_robot: int = 0  # collisions the robot caused (alone or with the human)
     collision_human: int = 0  # collisions the human alone caused
+    adaptive_rule: str | None = None  # an adaptive condition's rule (alpha: the robot's alpha at the start)
 
 
 class BalanceOut(BaseModel):
@@ -250,6 +251,7 @@ class LiveRow(BaseModel):
     practice: bool
     road_length_m: float
     alpha: float
+    adaptive_rule: str | None = None  # an adaptive condition's rule (alpha: the robot's alpha at the start)
     state: str
     tick: int | None
     t_s: float | None
@@ -278,6 +280,7 @@ class TrialRow(BaseModel):
     practice: bool
     road_length_m: float
     alpha: float
+    adaptive_rule: str | None = None  # an adaptive condition's rule (alpha: the robot's alpha at the start)
     robot_colour: str
     planner_mode: str
     world: str
@@ -313,6 +316,7 @@ class ReplayConfig(BaseModel):
     human: dict
     robot: dict
     tick_s: float
+    estimator_grid: list[float] = []  # the alpha_H values of ticks["estimate"] (the robot's posterior)
 
 
 class TrialDetailOut(BaseModel):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from typing import Literal
 
 from fastapi import APIRouter, Query, Request
@@ -21,7 +22,7 @@ router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRout
 
 TICK_COLUMNS = ("tick", "t", "human_y", "human_x", "human_v", "human_lane", "robot_y", "robot_x", "robot_v",
                 "robot_lane", "human_action", "robot_action", "keys", "human_reward", "robot_reward", "collision",
-                "planner_elapsed_ms", "safety_override", "safety_rejected")
+                "planner_elapsed_ms", "safety_override", "safety_rejected", "estimate_mean", "robot_alpha")
 
 
 def _answers(protocol: Protocol, response: Response | None) -> list[AnswerOut]:
@@ -39,6 +40,7 @@ def _row(t: Trial, p: Participant, r: Response | None, protocol: Protocol) -> Tr
     return TrialRow(
         trial_id=t.id, study_id=p.study_id, public_id=p.public_id, label=p.label, simulated=p.simulated,
         index=t.index, practice=t.practice, road_length_m=t.road_length_m, alpha=t.alpha,
+        adaptive_rule=t.adaptive_rule,
         robot_colour=t.robot_colour, planner_mode=t.planner_mode, world=t.world, safety=t.safety,
         outcome=t.outcome, collision=t.collision, collision_cause=t.collision_cause,
         human_success=t.human_success, robot_success=t.robot_success,
@@ -117,7 +119,10 @@ def trial_detail(trial_id: DbId, admin: CurrentAdmin, request: Request) -> Trial
         human={"colour": protocol.start.human_colour, "goal_lane": t.robot_lane},
         robot={"colour": t.robot_colour, "goal_lane": t.human_lane},
         tick_s=protocol.dynamics.dt_s)
-    columns = {c: [getattr(k, c) for k in ticks] for c in TICK_COLUMNS}
+    columns: dict[str, list] = {c: [getattr(k, c) for k in ticks] for c in TICK_COLUMNS}
+    # the robot's posterior over alpha_H per tick, on the protocol's grid (docs/task_model.md)
+    columns["estimate"] = [None if k.estimate is None else json.loads(k.estimate) for k in ticks]
+    config.estimator_grid = list(protocol.estimator.grid)
     event_rows = [{"kind": k, "detail": d, "at": at.isoformat()} for k, d, at in events]
     if reason is not None:
         event_rows.append({"kind": "abort_reason", "detail": reason, "at": (t.ended_at or t.started_at).isoformat()})
