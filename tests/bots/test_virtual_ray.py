@@ -21,7 +21,7 @@ pytestmark = pytest.mark.integration
 
 # columns whose values come from the clock or from a random token, not from the seed
 WALL_TIME = {"created_at", "consent_at", "completed_at", "last_seen_at", "started_at", "ended_at", "at",
-             "planner_elapsed_ms", "completion_code", "token"}
+             "planner_elapsed_ms", "estimator_ms", "completion_code", "token"}
 KEYS = {"id", "study_id", "participant_id", "trial_id"}
 
 

@@ -31,7 +31,7 @@ def test_the_estimate_reaches_spectators_and_never_the_participant(protocol):
     assert estimate_data(protocol, None) is None and estimate_data(protocol, {"value": 1.0}) is None
 
     participant, spectator = _Socket(), _Socket()
-    lt = SimpleNamespace(ws=participant, send_lock=asyncio.Lock(), spectators={spectator})
+    lt = SimpleNamespace(ws=participant, send_lock=asyncio.Lock(), spectators={spectator}, remote_watchers={})
     frame = {"type": "frame", "tick": 7, "t": 1.4}
     asyncio.run(SessionManager._send(None, lt, frame, spectators_only={"estimate": estimate}))
     assert participant.sent == [frame]
