@@ -1,14 +1,19 @@
 """A participant's schedule: a pure function of (protocol, study seed, participant key).
 
 Everything random about a participant's trials (condition order, start lanes, robot start speed,
-robot colour, the planner's tie-breaking seed) is drawn here, so the schedule can be regenerated
-and audited after the study from the stored seed and key alone.
+robot colour, the planner's tie-breaking seed, the view) is drawn here, so the schedule can be
+regenerated and audited after the study from the stored seed and key alone (and, in a design with
+the view between participants, the participant's stored view: `between_view` of their join order).
+
+The view (`[view]`) is drawn from a stream of its own (`_rng(seed, key + ":view")`), so a protocol
+with a fixed view gets exactly the trials it had before views existed, and adding a view factor
+leaves every participant's conditions and start states as they were.
 """
 
 from __future__ import annotations
 
 import hashlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -27,6 +32,7 @@ class TrialSpec:
     human_speed_mps: float
     robot_speed_mps: float
     robot_colour: str
+    view: str = "top-down"  # "top-down" or "first-person" (study_protocol.schema.VIEWS)
 
     @property
     def human_goal(self) -> int:
@@ -49,9 +55,9 @@ def _rng(study_seed: int, participant_key: str) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int.from_bytes(digest[:16], "big")))
 
 
-def _conditions(protocol: Protocol, rng: np.random.Generator) -> list[Condition]:
+def _conditions(protocol: Protocol, rng: np.random.Generator, n: int | None = None) -> list[Condition]:
     design = protocol.conditions.all()
-    n = protocol.schedule.trials
+    n = protocol.schedule.trials if n is None else n
     if protocol.schedule.assignment == "uniform":
         picks = rng.integers(0, len(design), size=n)
         return [design[i] for i in picks]
@@ -79,13 +85,66 @@ def draw_trial(protocol: Protocol, rng: np.random.Generator, index: int, practic
     )
 
 
-def schedule_for(protocol: Protocol, study_seed: int, participant_key: str) -> list[TrialSpec]:
-    """Practice trials first (index 0..), then the analysed trials, in the order they are run."""
+def between_view(protocol: Protocol, study_seed: int, ordinal: int) -> str:
+    """The view of the study's participant number ``ordinal`` (0 = the first to join) in a design with
+    the view between participants: permuted blocks, so every block of len(views) participants in join
+    order holds each view once (the counts never differ by more than one), the order within a block
+    drawn from the study seed. For other designs: views[0]."""
+    views = protocol.view.views
+    if protocol.view.design != "between":
+        return views[0]
+    if ordinal < 0:
+        raise ValueError(f"participant ordinal {ordinal} is negative")
+    block, position = divmod(int(ordinal), len(views))
+    order = _rng(study_seed, f"view-block:{block}").permutation(len(views))
+    return views[int(order[position])]
+
+
+def _views(protocol: Protocol, rng: np.random.Generator, n: int) -> list[str]:
+    """The views of n trials within a participant: each view n // len(views) times, the remainder
+    views drawn without replacement, order shuffled."""
+    views = protocol.view.views
+    reps, rest = divmod(n, len(views))
+    chosen = list(range(len(views))) * reps + [int(i) for i in rng.choice(len(views), size=rest, replace=False)]
+    return [views[chosen[i]] for i in rng.permutation(len(chosen))]
+
+
+def _with_views(protocol: Protocol, study_seed: int, participant_key: str, rng: np.random.Generator,
+                participant_view: str | None) -> tuple[list[Condition], list[str], list[str]]:
+    """(conditions of the analysed trials, their views, the practice trials' views)."""
+    v = protocol.view
+    n, n_practice = protocol.schedule.trials, protocol.schedule.practice_trials
+    if v.design == "fixed":
+        return _conditions(protocol, rng), [v.views[0]] * n, [v.views[0]] * n_practice
+    vrng = _rng(study_seed, participant_key + ":view")
+    if v.design == "between":
+        if participant_view is None:  # no stored view (a headless tool): drawn from the key alone
+            participant_view = v.views[int(vrng.integers(0, len(v.views)))]
+        if participant_view not in v.views:
+            raise ValueError(f"view {participant_view!r} is not one of the protocol's views {v.views}")
+        return _conditions(protocol, rng), [participant_view] * n, [participant_view] * n_practice
+    # within: the views balanced over the analysed trials; with balanced assignment the conditions are
+    # balanced within each view too. Practice trials go through the views in the order first met.
+    views = _views(protocol, vrng, n)
+    if protocol.schedule.assignment == "uniform":
+        conds = _conditions(protocol, rng)
+    else:
+        per_view = {name: iter(_conditions(protocol, rng, views.count(name))) for name in v.views}
+        conds = [next(per_view[name]) for name in views]
+    first_met = list(dict.fromkeys(views + list(v.views)))
+    return conds, views, [first_met[i % len(first_met)] for i in range(n_practice)]
+
+
+def schedule_for(protocol: Protocol, study_seed: int, participant_key: str, *,
+                 participant_view: str | None = None) -> list[TrialSpec]:
+    """Practice trials first (index 0..), then the analysed trials, in the order they are run.
+    ``participant_view``: the participant's stored view in a design with the view between participants."""
     rng = _rng(study_seed, participant_key)
-    conds = _conditions(protocol, rng)
+    conds, views, practice_views = _with_views(protocol, study_seed, participant_key, rng, participant_view)
     trials: list[TrialSpec] = []
     for i in range(protocol.schedule.practice_trials):
-        trials.append(draw_trial(protocol, rng, i, True, protocol.schedule.practice_condition))
-    for cond in conds:
-        trials.append(draw_trial(protocol, rng, len(trials), False, cond))
+        spec = draw_trial(protocol, rng, i, True, protocol.schedule.practice_condition)
+        trials.append(replace(spec, view=practice_views[i]))
+    for cond, view in zip(conds, views, strict=True):
+        trials.append(replace(draw_trial(protocol, rng, len(trials), False, cond), view=view))
     return trials

@@ -103,6 +103,35 @@ class Schedule(_Strict):
     practice_condition: Condition = Condition(road_length_m=200.0, alpha=0.6)
 
 
+VIEWS = ("top-down", "first-person")
+
+
+class View(_Strict):
+    """How the participant sees the road: the top-down canvas (the paper) or the first-person WebGL view
+    from the driver's seat (web/common/firstperson.js). Fixed for the study, or a factor of the design."""
+
+    design: Literal["fixed", "between", "within"] = Field(
+        "fixed", description="fixed: every trial in views[0]; between: each participant drives all trials in one "
+        "view, balanced over participants in join order; within: each participant drives every view, "
+        "balanced within the participant alongside the conditions")
+    views: list[Literal["top-down", "first-person"]] = Field(
+        default=["top-down"], min_length=1, description="the view(s) of the study")
+
+    @model_validator(mode="after")
+    def _views(self) -> View:
+        if len(set(self.views)) != len(self.views):
+            raise ValueError("view.views repeat")
+        if self.design == "fixed" and len(self.views) != 1:
+            raise ValueError("view.design 'fixed' takes exactly one view")
+        if self.design != "fixed" and len(self.views) < 2:
+            raise ValueError(f"view.design {self.design!r} needs two views")
+        return self
+
+    @property
+    def uses_first_person(self) -> bool:
+        return "first-person" in self.views
+
+
 class StartState(_Strict):
     human_speed_mps: float = Field(15.0, ge=0)
     robot_speed_mean_mps: float = Field(15.0, ge=0)
@@ -214,6 +243,7 @@ class Protocol(_Strict):
     schedule: Schedule = Schedule()
     start: StartState = StartState()
     trial: Trial = Trial()
+    view: View = View()
     questionnaire: list[Question] = Field(min_length=1)
     texts: Texts = Texts()
     crowdsourcing: Crowdsourcing = Crowdsourcing()

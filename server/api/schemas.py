@@ -75,6 +75,8 @@ class ParticipantState(BaseModel):
     practice: bool
     analysed_done: int
     analysed_total: int
+    views: list[Literal["top-down", "first-person"]] = ["top-down"]
+    view: Literal["top-down", "first-person"] | None = None
     text_html: str | None = None
     questions: list[QuestionOut] | None = None
     demographics: DemographicsOptions | None = None
@@ -136,6 +138,7 @@ class HelloMsg(BaseModel):
     human: AgentInfo
     robot: AgentInfo
     tick_s: float
+    view: Literal["top-down", "first-person"]
 
 
 class CarFrame(BaseModel):

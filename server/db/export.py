@@ -112,6 +112,8 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("last_seen_at", "datetime", "UTC", "last activity seen by the server"),
         _c("trials_ended", "integer", "", "analysed (non-practice) trials that ended, any outcome"),
         _c("responses", "integer", "", "trials answered (practice included)"),
+        _c("view", "string", "", "the participant's view in a design with the view between participants "
+           "(top-down or first-person, balanced over participants in join order); empty in other designs"),
     ),
     "trials": (
         _c("trial_id", "integer", "", "the trial's id; key of ticks.csv rows via participant_id + trial_index too"),
@@ -131,6 +133,8 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("safety", "string", "", "the safety layer over the robot's planner: viable, one-step, or none (the "
            "planner as published); empty for trials stored before the layer existed"),
         _c("world", "string", "", "the simulator the trial ran in: sumo or kinematic"),
+        _c("view", "string", "", "the view the participant drove in: top-down (the paper's) or first-person (from "
+           "the driver's seat); drawn by the schedule from the protocol's [view]"),
         _c("outcome", "string", "", "completed (both cars left the road), collision, timeout (time cap reached) "
            "or aborted (the participant left or the server stopped); empty: never ended"),
         _c("collision", "boolean", "", "the cars' footprints overlapped (the trial then ended; a failure for both "
@@ -357,7 +361,7 @@ def _participant_rows(conn: Connection, where) -> Iterable[dict]:
             "consent_at": r.consent_at, "step": r.step, "current_trial_index": r.current_trial_index,
             "completed": r.completed_at is not None or r.step == "done", "completed_at": r.completed_at,
             "completion_code": r.completion_code, "created_at": r.created_at, "last_seen_at": r.last_seen_at,
-            "trials_ended": r.ended or 0, "responses": r.answered or 0,
+            "trials_ended": r.ended or 0, "responses": r.answered or 0, "view": r.view,
         }
 
 
@@ -376,7 +380,8 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
             "human_start_lane": r.human_lane, "robot_start_lane": r.robot_lane,
             "human_goal_lane": r.robot_lane, "robot_goal_lane": r.human_lane,
             "human_start_speed_mps": r.human_speed_mps, "robot_start_speed_mps": r.robot_speed_mps,
-            "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world, "outcome": r.outcome,
+            "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world, "view": r.view,
+            "outcome": r.outcome,
             "collision": r.collision, "collision_cause": r.collision_cause,
             "human_success": r.human_success, "robot_success": r.robot_success,
             "human_merge_time_s": r.human_merge_time_s, "robot_merge_time_s": r.robot_merge_time_s,
@@ -435,6 +440,13 @@ def _software(version: str | None, commit: str | None) -> str:
                                                               " (not run from a git checkout)")
 
 
+_VIEW_DESIGN = {
+    "fixed": "fixed for the study",
+    "between": "a factor between participants (`participants.view`)",
+    "within": "a factor within participants, balanced alongside the conditions",
+}
+
+
 def codebook_markdown(studies: list[tuple[int, str, str, Protocol]], files: list[str], *,
                       created_by: dict[int, tuple[str | None, str | None]] | None = None) -> str:
     """The codebook: conventions, each study's questions, then every column of every table.
@@ -467,6 +479,8 @@ def codebook_markdown(studies: list[tuple[int, str, str, Protocol]], files: list
         if sid in created_by:
             w(f" Created by {_software(*created_by[sid])}.")
         w("\n\n")
+        v = protocol.view
+        w(f"View: {_VIEW_DESIGN[v.design]} ({', '.join(f'`{name}`' for name in v.views)}; `trials.view`).\n\n")
         for col, q in questions(protocol).items():
             opts = "; ".join(f"{o.value} = {o.label}" for o in q.options)
             w(f"- `{col}` (question id `{q.id}`): \"{q.text}\" Options (value = label): {opts}.\n")

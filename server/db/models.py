@@ -42,6 +42,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from server import provenance
 from server.sim.attribution import CAUSES
 from server.sim.trial import OUTCOMES
+from study_protocol.schema import VIEWS
 
 STUDY_STATUSES: tuple[str, ...] = ("open", "paused", "closed")
 WORLDS: tuple[str, ...] = ("sumo", "kinematic")
@@ -126,6 +127,7 @@ class Participant(Base):
         UniqueConstraint("study_id", "external_id"),
         CheckConstraint("age IS NULL OR (age >= 0 AND age <= 150)", name="age"),
         CheckConstraint("current_trial_index >= 0", name="current_trial_index"),
+        CheckConstraint("view IS NULL OR " + _in("view", VIEWS), name="view"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -145,6 +147,9 @@ class Participant(Base):
     simulated: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     last_seen_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    # The participant's view in a design with the view between participants (study_protocol.schedule.
+    # between_view of their join order, drawn when they join); NULL in every other design.
+    view: Mapped[str | None] = mapped_column(String(16))
 
     study: Mapped[Study] = relationship(back_populates="participants")
     trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.index")
@@ -161,6 +166,7 @@ class Trial(Base):
         CheckConstraint("outcome IS NULL OR " + _in("outcome", OUTCOMES), name="outcome"),
         CheckConstraint("collision_cause IS NULL OR " + _in("collision_cause", CAUSES), name="collision_cause"),
         CheckConstraint('"index" >= 0', name="index"),
+        CheckConstraint(_in("view", VIEWS), name="view"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -178,6 +184,9 @@ class Trial(Base):
     planner_mode: Mapped[str] = mapped_column(String(32))
     safety: Mapped[str | None] = mapped_column(String(16))  # the safety layer that ran (NULL: before it existed)
     world: Mapped[str] = mapped_column(String(16))
+    # The view the participant drove in (the schedule's TrialSpec.view); trials stored before views
+    # existed were all top-down.
+    view: Mapped[str] = mapped_column(String(16), default="top-down", server_default="top-down")
     outcome: Mapped[str | None] = mapped_column(String(16))  # NULL until the trial ended
     collision: Mapped[bool | None] = mapped_column(Boolean)
     collision_cause: Mapped[str | None] = mapped_column(String(8))  # robot / human / both (server/sim/attribution.py)

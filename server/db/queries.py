@@ -14,7 +14,8 @@ Studies and participants
   `participant_by_external_id`)
 - `participant_by_token`, `participant_by_public_id`, `participant_by_external_id`
 - `record_consent`, `record_demographics`, `set_step`, `complete_participant`, `touch`
-- `schedule_of(participant) -> list[TrialSpec]`: ``schedule_for(protocol, study.seed, public_id)``
+- `schedule_of(participant) -> list[TrialSpec]`: ``schedule_for(protocol, study.seed, public_id)`` (with the
+  participant's stored ``view`` in a design with the view between participants)
 
 Trials
 - `start_trial(s, participant, spec, *, planner_mode, world) -> Trial`: idempotent on
@@ -66,7 +67,7 @@ from server.db.models import (
 from server.sim.trial import OUTCOMES, TrialResult
 from server.sim.trial import Tick as SimTick
 from study_protocol.loader import protocol_from_json, protocol_hash, protocol_json
-from study_protocol.schedule import TrialSpec, schedule_for
+from study_protocol.schedule import TrialSpec, between_view, schedule_for
 from study_protocol.schema import Protocol, Question
 
 ANSWER_COLUMNS: tuple[str, ...] = ("q1", "q2")  # the protocol's first and second question, in order
@@ -105,8 +106,8 @@ def _protocol(text: str) -> Protocol:
 
 
 @functools.lru_cache(maxsize=1024)
-def _schedule(text: str, seed: int, key: str) -> tuple[TrialSpec, ...]:
-    return tuple(schedule_for(_protocol(text), seed, key))
+def _schedule(text: str, seed: int, key: str, view: str | None = None) -> tuple[TrialSpec, ...]:
+    return tuple(schedule_for(_protocol(text), seed, key, participant_view=view))
 
 
 def questions(protocol: Protocol) -> dict[str, Question]:
@@ -160,13 +161,20 @@ def set_study_status(s: Session, study: Study, status: str) -> Study:
 # --- participants ------------------------------------------------------------------------------
 def create_participant(s: Session, study: Study, *, label: str | None = None, external_id: str | None = None,
                        simulated: bool = False) -> Participant:
-    """A new participant with a fresh public id and access token."""
+    """A new participant with a fresh public id and access token (and, in a design with the view between
+    participants, their view)."""
     if external_id is not None:
         if not external_id:
             raise ValueError("external id is empty")
         if participant_by_external_id(s, study, external_id) is not None:
             raise DuplicateParticipant(f"external id {external_id!r} already joined study {study.id}")
-    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated))
+    protocol = get_protocol(study)
+    view = None
+    if protocol.view.design == "between":
+        # join order within the study: permuted blocks keep the views balanced over participants
+        ordinal = s.scalar(select(func.count()).select_from(Participant).where(Participant.study_id == study.id))
+        view = between_view(protocol, int(study.seed), int(ordinal or 0))
+    p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated), view=view)
     s.add(p)
     s.flush()
     return p
@@ -242,7 +250,7 @@ def touch(s: Session, participant: Participant) -> None:
 def schedule_of(participant: Participant) -> list[TrialSpec]:
     """The participant's trials in order (practice first), regenerated from the stored seed and key."""
     study = participant.study
-    return list(_schedule(study.protocol_json, int(study.seed), participant.public_id))
+    return list(_schedule(study.protocol_json, int(study.seed), participant.public_id, participant.view))
 
 
 # --- trials ------------------------------------------------------------------------------------
@@ -262,7 +270,7 @@ def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planne
             road_length_m=float(spec.road_length_m), alpha=float(spec.alpha), seed=int(spec.seed),
             robot_colour=spec.robot_colour, human_lane=int(spec.human_lane), robot_lane=int(spec.robot_lane),
             human_speed_mps=float(spec.human_speed_mps), robot_speed_mps=float(spec.robot_speed_mps),
-            planner_mode=planner_mode, safety=safety, world=world, started_at=utcnow(),
+            planner_mode=planner_mode, safety=safety, world=world, view=spec.view, started_at=utcnow(),
         ).on_conflict_do_nothing(index_elements=["participant_id", "index"])
     )
     return s.scalars(select(Trial).where(where)).one()

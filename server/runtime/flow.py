@@ -222,6 +222,10 @@ def state(p: Participant, render_markdown) -> dict:
         "practice": bool(sched[idx].practice) if idx < len(sched) else False,
         "analysed_done": analysed_done,
         "analysed_total": len(sched) - practice_n,
+        # the views this participant drives in (the page checks WebGL before consent when one is
+        # first-person) and the current trial's
+        "views": list(dict.fromkeys(spec.view for spec in sched)),
+        "view": sched[idx].view if idx < len(sched) else None,
         "text_html": None, "questions": None, "demographics": None, "completion": None, "preview": None,
     }
     texts = {CONSENT: "consent", INSTRUCTIONS: "instructions", DEBRIEF: "debrief", SCREENED_OUT: "screened_out"}

@@ -59,7 +59,7 @@ class LiveTrial:
             "car": {"length_m": p.car.length_m, "width_m": p.car.width_m},
             "human": {"colour": p.start.human_colour, "goal_lane": s.human_goal},
             "robot": {"colour": s.robot_colour, "goal_lane": s.robot_goal},
-            "tick_s": p.dynamics.dt_s,
+            "tick_s": p.dynamics.dt_s, "view": s.view,
         }
 
 

@@ -236,6 +236,7 @@ class TrialRow(BaseModel):
     robot_colour: str
     planner_mode: str
     world: str
+    view: str
     safety: str | None = None  # the safety layer that ran (None: stored before the layer existed)
     outcome: str | None
     collision: bool | None
@@ -268,6 +269,7 @@ class ReplayConfig(BaseModel):
     human: dict
     robot: dict
     tick_s: float
+    view: str = "top-down"  # the view the trial was driven in; the replay can show either
 
 
 class TrialDetailOut(BaseModel):

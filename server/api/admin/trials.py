@@ -39,7 +39,7 @@ def _row(t: Trial, p: Participant, r: Response | None, protocol: Protocol) -> Tr
     return TrialRow(
         trial_id=t.id, study_id=p.study_id, public_id=p.public_id, label=p.label, simulated=p.simulated,
         index=t.index, practice=t.practice, road_length_m=t.road_length_m, alpha=t.alpha,
-        robot_colour=t.robot_colour, planner_mode=t.planner_mode, world=t.world, safety=t.safety,
+        robot_colour=t.robot_colour, planner_mode=t.planner_mode, world=t.world, view=t.view, safety=t.safety,
         outcome=t.outcome, collision=t.collision, collision_cause=t.collision_cause,
         human_success=t.human_success, robot_success=t.robot_success,
         human_merge_time_s=t.human_merge_time_s, robot_merge_time_s=t.robot_merge_time_s,
@@ -116,7 +116,7 @@ def trial_detail(trial_id: DbId, admin: CurrentAdmin, request: Request) -> Trial
         # goals are the other car's start lane (the cars swap lanes)
         human={"colour": protocol.start.human_colour, "goal_lane": t.robot_lane},
         robot={"colour": t.robot_colour, "goal_lane": t.human_lane},
-        tick_s=protocol.dynamics.dt_s)
+        tick_s=protocol.dynamics.dt_s, view=t.view)
     columns = {c: [getattr(k, c) for k in ticks] for c in TICK_COLUMNS}
     event_rows = [{"kind": k, "detail": d, "at": at.isoformat()} for k, d, at in events]
     if reason is not None:
