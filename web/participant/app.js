@@ -4,6 +4,7 @@
 import { ApiError, createApi } from "./api.js";
 import { focusElement } from "./dom.js";
 import { createDriveView } from "./drive.js";
+import { webglAvailable } from "/web/common/webgl.js";
 import { createStore } from "./store.js";
 import {
   consentView,
@@ -106,7 +107,15 @@ function showMessage(kind, detail) {
   show(`message:${kind}`, messageView(kind, detail), "");
 }
 
+// A study that shows the first-person view needs WebGL: a browser without it is told at once (before
+// consent), never shown a blank canvas in the middle of the study.
+const NEEDS_NO_DRIVE = new Set(["debrief", "screened_out", "declined"]);
+
 function render(state, { force = false } = {}) {
+  if ((state.views ?? []).includes("first-person") && !NEEDS_NO_DRIVE.has(state.step) && !webglAvailable()) {
+    showMessage("no_webgl");
+    return;
+  }
   const key = `${state.step}:${state.trial_index ?? ""}`;
   // A running drive stays as it is when the same state comes again (it holds the WebSocket).
   if (!force && current?.key === key && state.step === "trial") return;

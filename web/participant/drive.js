@@ -1,5 +1,11 @@
 // The driving step: the WebSocket of docs/protocol.md ("Driving"), the keyboard, and the render
-// loop that draws the road with web/common/road.js at the display's frame rate.
+// loop that draws the road at the display's frame rate: top-down with web/common/road.js, or from the
+// driver's seat with web/common/firstperson.js (WebGL; loaded only when a trial's `hello` asks for
+// the first-person view). Both draw the same interpolated frames (FrameBuffer).
+//
+// Test hook: with `debug=view` in the page's query string, `window.__driveDebug` gives the view
+// drawing now, the frame it drew last, and hold(true|false) to stop and restart the drawing (the
+// drive goes on), so a test can read the picture against the state it shows.
 
 import { FrameBuffer, RoadView } from "/web/common/road.js";
 import { h } from "./dom.js";
@@ -12,6 +18,10 @@ const RESTORED_BANNER_MS = 4000;
 const END_MESSAGE_MS = 1200; // how long the end-of-drive message shows before the next step
 const COUNTDOWN_FALLBACK_MS = 1600;
 const GO_MS = 700;
+const VIEW_LABELS = {
+  "top-down": "Top-down view of the road: your white car and the other car",
+  "first-person": "View from the driver's seat of your car: the road ahead, the other car, three mirrors and the speedometer",
+};
 
 // What ended the drive, in words true for every way it can end: nothing here says whether anyone
 // reached their lane ("completed" only means both cars have passed the end of the road).
@@ -60,6 +70,19 @@ class DriveSession {
 
     this._build(title);
     this.view = new RoadView(this.canvas, null);
+    this.viewKind = "top-down";
+    this.lastFrame = null;
+    this.held = false;
+    if (new URLSearchParams(location.search).get("debug") === "view") {
+      const session = this;
+      window.__driveDebug = {
+        owner: session,
+        get view() { return session.view; },
+        get viewKind() { return session.viewKind; },
+        get frame() { return session.lastFrame; },
+        hold(on) { session.held = !!on; },
+      };
+    }
     this.buffer = new FrameBuffer(0.2);
     this.keys = new KeySender((msg) => this._send(msg), { maxPerSecond: 30 });
     this._bindInput();
@@ -79,15 +102,11 @@ class DriveSession {
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Distance to the end of the road: "), this.distanceEl),
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Speed: "), this.speedEl),
     );
-    this.canvas = h("canvas", {
-      id: "road",
-      role: "img",
-      "aria-label": "Top-down view of the road: your white car and the other car",
-    });
+    this.canvas = this._newCanvas("top-down");
     this.countdownEl = h("div", { class: "countdown", id: "countdown", "aria-live": "assertive", hidden: true });
     this.bannerEl = h("div", { class: "banner", id: "banner", role: "status", "aria-live": "polite", hidden: true });
     this.messageEl = h("div", { class: "drive-message", id: "drive-message", "aria-live": "polite", hidden: true });
-    const stage = h("div", { class: "stage" }, this.canvas, hud, this.bannerEl, this.countdownEl, this.messageEl);
+    this.stageEl = h("div", { class: "stage" }, this.canvas, hud, this.bannerEl, this.countdownEl, this.messageEl);
     const hint = h(
       "p",
       { class: "hint", id: "drive-hint" },
@@ -95,8 +114,46 @@ class DriveSession {
       h("span", { class: "hint-item" }, h("kbd", {}, "↓"), " slower"),
       h("span", { class: "hint-item" }, h("kbd", {}, "←"), " ", h("kbd", {}, "→"), " change lane"),
     );
-    this.el = h("section", { class: "drive", "aria-labelledby": "drive-title" }, this.titleEl, stage, hint);
+    this.el = h("section", { class: "drive", "aria-labelledby": "drive-title" }, this.titleEl, this.stageEl, hint);
     this._showMessage("Connecting to the drive…", "quiet");
+  }
+
+  _newCanvas(kind) {
+    return h("canvas", { id: "road", role: "img", "aria-label": VIEW_LABELS[kind], "data-view": kind });
+  }
+
+  /** Draw with the view the trial asks for; a new canvas when it changes (a canvas keeps its first
+   * context: 2D or WebGL). The first-person renderer (and three.js) is loaded on first use. */
+  async _useView(kind, hello) {
+    if (kind === this.viewKind) {
+      this.view?.setConfig(hello);
+      return;
+    }
+    this.view = null; // nothing is drawn until the new view is ready
+    this.viewKind = kind;
+    const canvas = this._newCanvas(kind);
+    let view;
+    try {
+      if (kind === "first-person") {
+        const { FirstPersonView } = await import("/web/common/firstperson.js");
+        view = new FirstPersonView(canvas, hello);
+      } else {
+        view = new RoadView(canvas, hello);
+      }
+    } catch (err) {
+      console.warn("the view could not start", err);
+      this._showMessage("This drive cannot be shown in this browser", "stop",
+        "It needs WebGL (3D graphics). Please contact the experimenter.");
+      return;
+    }
+    if (this.destroyed || this.viewKind !== kind) {
+      view.dispose?.();
+      return;
+    }
+    this.view?.dispose?.();
+    this.canvas.replaceWith(canvas);
+    this.canvas = canvas;
+    this.view = view;
   }
 
   _showBanner(text, kind = "warn") {
@@ -165,8 +222,10 @@ class DriveSession {
   _render = (now) => {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
     this.raf = requestAnimationFrame(this._render);
+    if (!this.view || this.held) return;
     const { frameA, frameB, alpha } = this.buffer.sample(now);
     const frame = this.view.draw(frameA, frameB, alpha, { nowMs: now });
+    this.lastFrame = frame;
     this._updateHud(frame);
   };
 
@@ -317,7 +376,7 @@ class DriveSession {
     this.lost = false;
     this.reconnectAttempt = 0;
     this.trialIndex = hello.trial_index;
-    this.view.setConfig(hello);
+    this._useView(hello.view === "first-person" ? "first-person" : "top-down", hello);
     this.buffer = new FrameBuffer(hello.tick_s ?? 0.2);
     this._hideMessage();
     this._hideCountdown();
@@ -450,6 +509,8 @@ class DriveSession {
     if (this.destroyed) return;
     this.destroyed = true;
     cancelAnimationFrame(this.raf);
+    this.view?.dispose?.();
+    if (window.__driveDebug?.owner === this) delete window.__driveDebug;
     for (const t of Object.values(this.timers)) clearTimeout(t);
     window.removeEventListener("keydown", this.onKeyDown, true);
     window.removeEventListener("keyup", this.onKeyUp, true);

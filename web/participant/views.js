@@ -508,6 +508,14 @@ export const MESSAGES = {
   },
 };
 
+MESSAGES.no_webgl = {
+  title: "This browser cannot show the study",
+  text: "This study shows the road in 3D from the driver's seat, which needs WebGL, and this browser has it " +
+    "turned off or does not support it. Please open your link in an up-to-date Chrome, Firefox, Edge or " +
+    "Safari with hardware acceleration turned on. Nothing has been recorded yet.",
+  reload: false,
+};
+
 export function messageView(kind, detail = null) {
   const m = MESSAGES[kind] ?? MESSAGES.error;
   const heading = h("h1", { tabindex: "-1" }, m.title);

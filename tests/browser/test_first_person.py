@@ -1,0 +1,206 @@
+"""The first-person view in a real headless Chromium (software WebGL: SwiftShader) against a real server
+with a real worker: a drive with real key presses, and the canvas checked by its pixels where the
+renderer's own projection says the other car is (ahead through the windscreen, behind in a mirror),
+and its indicator blinking. A browser without WebGL is told so before the consent page."""
+
+from __future__ import annotations
+
+import io
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from server.db import queries
+from tests.browser.pages import join_and_answer_demographics
+from tests.integration.live_server import live_server, quick_protocol
+
+pytestmark = [pytest.mark.browser, pytest.mark.integration]
+
+INDICATOR_ON = "#ffe066"  # web/common/road.js, INDICATOR_COLOUR
+FRAME = "() => window.__driveDebug.frame"
+GAP_M = 6.0  # the other car this far ahead or behind (centre to centre) is "ahead" or "behind"
+CAR_LENGTH_M = 5.0  # the protocol's car.length_m
+
+
+def _rgb(colour: str) -> np.ndarray:
+    return np.array([int(colour[i:i + 2], 16) for i in (1, 3, 5)])
+
+
+def _first_person_protocol():
+    """Two short drives in the first-person view (no practice; each stopped by a 14 s time cap at the
+    latest), both cars starting side by side at 15 m/s: one with a selfish robot (alpha 1), which does not
+    hold back when the participant brakes, one with a considerate robot (alpha 0.2), which lets a
+    participant who speeds up pass (balanced: one of each, in either order)."""
+    p = quick_protocol(countdown_s=1, symmetric_start=True, trials=2, alphas=[0.2, 1.0], practice_road_m=150.0,
+                       time_cap_s=14.0)
+    return p.model_copy(update={
+        "conditions": p.conditions.model_copy(update={"road_lengths_m": [150.0]}),
+        "schedule": p.schedule.model_copy(update={"practice_trials": 0, "assignment": "balanced"}),
+        "view": p.view.model_copy(update={"views": ["first-person"]}),
+    })
+
+
+def _look(page, where: str, face: str, height: float = 0.5) -> dict | None:
+    """Stop the drawing and return the last drawn frame with the screen position of the middle of the
+    robot car's `face` ("rear" or "front", below its lamps) and of its indicator lamps (front and rear, on
+    the signalled side) in picture `where`; None without a robot. The drawing stays stopped until `_go_on`."""
+    return page.evaluate("""([where, face, height, halfLength]) => {
+        const d = window.__driveDebug;
+        d.hold(true);
+        const f = d.frame;
+        if (!f || !f.robot || !f.human) return null;
+        const v = d.view;
+        const side = f.robot_signal;
+        const lamp = (end) => {
+            if (!side) return null;
+            const p = v.lampPosition("robot", side, end);
+            return p && v.project(p.x, p.y, p.height, where);
+        };
+        const faceY = f.robot.y + (face === "front" ? halfLength : -halfLength);
+        return { human: f.human, robot: f.robot, signal: side, centre: v.project(f.robot.x, faceY, height, where),
+                 front: lamp("front"), rear: lamp("rear"), face_y: faceY };
+    }""", [where, face, height, CAR_LENGTH_M / 2])
+
+
+def _go_on(page) -> None:
+    page.evaluate("() => window.__driveDebug.hold(false)")
+
+
+def _shot(page) -> np.ndarray:
+    return np.array(Image.open(io.BytesIO(page.locator("canvas#road").screenshot())).convert("RGB")).astype(int)
+
+
+def _share_near(img: np.ndarray, x: float, y: float, half: int, colour: str, tol: int) -> float:
+    """Fraction of the pixels in the (2 half + 1)^2 box at (x, y) within `tol` of `colour` (each channel)."""
+    xi, yi = int(round(x)), int(round(y))
+    box = img[max(0, yi - half):yi + half + 1, max(0, xi - half):xi + half + 1]
+    return float((np.abs(box - _rgb(colour)).max(axis=-1) <= tol).mean())
+
+
+def _lamp_state(page, where: str, end: str, colour: str) -> str | None:
+    """"lit" or "dark" at the spot of the robot's signalling lamp (`end`: "front" or "rear") in picture
+    `where`, None when it does not signal or the lamp is not in that picture."""
+    look = _look(page, where, end)
+    try:
+        spot = look and look[end]
+        if not spot:
+            return None
+        img = _shot(page)
+    finally:
+        _go_on(page)
+    if _share_near(img, spot["x"], spot["y"], 1, INDICATOR_ON, 40) >= 0.5:
+        return "lit"
+    if _share_near(img, spot["x"], spot["y"], 1, colour, 40) < 0.5:  # a dark lamp, not the car's body
+        return "dark"
+    return None
+
+
+def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, colour: str, lamps: set) -> None:
+    """Hold `key` until the robot is GAP_M ahead of (ahead=True) or behind the participant's car; on the
+    way, whenever the robot signals, add what its lamp's spot shows (lit / dark) to `lamps`: its rear lamp
+    through the windscreen (ahead), its front lamp in the mirrors (behind)."""
+    where, end = (("main",), "rear") if ahead else (("rear", "left", "right"), "front")
+    page.keyboard.down(key)
+    try:
+        stop = time.monotonic() + timeout_s
+        while time.monotonic() < stop:
+            f = page.evaluate(FRAME)
+            if f and f.get("robot") and f.get("human"):
+                gap = f["robot"]["y"] - f["human"]["y"]
+                if (gap > GAP_M) if ahead else (gap < -GAP_M):
+                    return
+                if f.get("robot_signal"):
+                    for w in where:
+                        state = _lamp_state(page, w, end, colour)
+                        if state:
+                            lamps.add(state)
+                            break
+            page.wait_for_timeout(60)
+        raise AssertionError(f"the other car never got {'ahead' if ahead else 'behind'} with {key} held: {f}")
+    finally:
+        page.keyboard.up(key)
+
+
+def _mirror_showing_robot(page) -> str:
+    for mirror in ("rear", "left", "right"):
+        look = _look(page, mirror, "front")
+        _go_on(page)
+        if look and look["centre"]:
+            return mirror
+    raise AssertionError(f"the car behind is in no mirror: {page.evaluate(FRAME)}")
+
+
+def _check_car(page, where: str, colour: str, face: str) -> None:
+    """The robot car's colour where the projection puts the middle of its `face` in picture `where`."""
+    look = _look(page, where, face)
+    assert look is not None and look["centre"] is not None, (where, look)
+    img = _shot(page)
+    _go_on(page)
+    c = look["centre"]
+    # the car is there in its own colour (unlit material: exact but for antialiasing) ...
+    assert _share_near(img, c["x"], c["y"], 2, colour, 10) > 0.5, (where, look, img[int(c["y"]), int(c["x"])])
+    # ... and not 3.5 m beside it (towards the road's middle: the other lane), a control for the check above
+    side = page.evaluate("""([where, x, y]) => window.__driveDebug.view.project(x, y, 0.5, where)""",
+                         [where, look["robot"]["x"] + (3.5 if look["robot"]["x"] < 4 else -3.5), look["face_y"]])
+    if side is not None:
+        assert _share_near(img, side["x"], side["y"], 2, colour, 10) < 0.5, (where, look, side)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with live_server(tmp_path_factory.mktemp("first-person"), protocol=_first_person_protocol(), pool_size=1) as s:
+        yield s
+
+
+def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, server):
+    page = browser.new_page(viewport={"width": 1280, "height": 720})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    join_and_answer_demographics(page, server.base + server.study_link + "?label=fp")
+    page.wait_for_selector("#instructions-start")
+    page.goto(page.url.split("?")[0] + "?debug=view")  # the test hook; the server keeps the step
+    page.click("#instructions-start")
+    lamps, seen = set(), set()
+    for index in (0, 1):
+        if index:
+            page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=30_000)  # the drive's end
+            page.click('.answer[data-q="q1"][data-value="1"]')
+            page.click('.answer[data-q="q2"][data-value="1"]')
+            page.click("#answers-submit")
+        page.wait_for_selector("canvas#road[data-view=first-person]", state="visible", timeout=30_000)
+        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
+        assert page.evaluate("() => window.__driveDebug.viewKind") == "first-person"
+        with server.db().session() as s:
+            trial = s.scalars(queries.select(queries.Trial).join(queries.Participant)
+                              .where(queries.Participant.label == "fp", queries.Trial.index == index)).one()
+            colour, view, alpha = trial.robot_colour, trial.view, trial.alpha
+        assert view == "first-person"
+        if alpha == 1.0:
+            # brake: the selfish robot passes, ahead through the windscreen (signalling, to move over)
+            _hold_key_until(page, "ArrowDown", ahead=True, timeout_s=10, colour=colour, lamps=lamps)
+            _check_car(page, "main", colour, "rear")
+            seen.add("ahead")
+        else:
+            # speed up: the considerate robot drops behind, into a mirror (the rear-view one or a side one)
+            _hold_key_until(page, "ArrowUp", ahead=False, timeout_s=10, colour=colour, lamps=lamps)
+            _check_car(page, _mirror_showing_robot(page), colour, "front")
+            seen.add("behind")
+    assert seen == {"ahead", "behind"}
+    # the lamp's spot was seen both lit and dark while the robot signalled: the indicator blinks
+    assert lamps == {"lit", "dark"}, lamps
+    assert errors == []
+    page.close()
+
+
+def test_a_browser_without_webgl_is_told_before_consent(browser, server):
+    page = browser.new_page()
+    page.add_init_script("""(() => { const get = HTMLCanvasElement.prototype.getContext;
+        HTMLCanvasElement.prototype.getContext = function (kind, ...rest) {
+            return /webgl/.test(kind) ? null : get.call(this, kind, ...rest); }; })()""")
+    page.goto(server.base + server.study_link)
+    page.wait_for_selector("#message-no_webgl", timeout=30_000)
+    assert "WebGL" in page.inner_text("#message-no_webgl")
+    assert page.locator("#consent-agree").count() == 0
+    page.close()
