@@ -7,7 +7,8 @@
 // drawing now, the frame it drew last, and hold(true|false) to stop and restart the drawing (the
 // drive goes on), so a test can read the picture against the state it shows.
 
-import { FrameBuffer, RoadView } from "/web/common/road.js";
+import { FrameBuffer } from "/web/common/road.js";
+import { SwitchableView } from "/web/common/viewswitch.js";
 import { h } from "./dom.js";
 import { KeySender, arrowOf } from "./keys.js";
 
@@ -69,16 +70,15 @@ class DriveSession {
     this.hud = { distance: null, speed: null };
 
     this._build(title);
-    this.view = new RoadView(this.canvas, null);
-    this.viewKind = "top-down";
+    this.view = new SwitchableView(this.canvas, null, VIEW_LABELS);
     this.lastFrame = null;
     this.held = false;
     if (new URLSearchParams(location.search).get("debug") === "view") {
       const session = this;
       window.__driveDebug = {
         owner: session,
-        get view() { return session.view; },
-        get viewKind() { return session.viewKind; },
+        get view() { return session.view.view; },
+        get viewKind() { return session.view.kind; },
         get frame() { return session.lastFrame; },
         hold(on) { session.held = !!on; },
       };
@@ -102,7 +102,7 @@ class DriveSession {
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Distance to the end of the road: "), this.distanceEl),
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Speed: "), this.speedEl),
     );
-    this.canvas = this._newCanvas("top-down");
+    this.canvas = h("canvas", { id: "road", role: "img" });
     this.countdownEl = h("div", { class: "countdown", id: "countdown", "aria-live": "assertive", hidden: true });
     this.bannerEl = h("div", { class: "banner", id: "banner", role: "status", "aria-live": "polite", hidden: true });
     this.messageEl = h("div", { class: "drive-message", id: "drive-message", "aria-live": "polite", hidden: true });
@@ -118,42 +118,17 @@ class DriveSession {
     this._showMessage("Connecting to the drive…", "quiet");
   }
 
-  _newCanvas(kind) {
-    return h("canvas", { id: "road", role: "img", "aria-label": VIEW_LABELS[kind], "data-view": kind });
-  }
-
-  /** Draw with the view the trial asks for; a new canvas when it changes (a canvas keeps its first
-   * context: 2D or WebGL). The first-person renderer (and three.js) is loaded on first use. */
+  /** Draw with the view the trial asks for (a new canvas when it changes). */
   async _useView(kind, hello) {
-    if (kind === this.viewKind) {
-      this.view?.setConfig(hello);
-      return;
-    }
-    this.view = null; // nothing is drawn until the new view is ready
-    this.viewKind = kind;
-    const canvas = this._newCanvas(kind);
-    let view;
+    this.view.setConfig(hello);
     try {
-      if (kind === "first-person") {
-        const { FirstPersonView } = await import("/web/common/firstperson.js");
-        view = new FirstPersonView(canvas, hello);
-      } else {
-        view = new RoadView(canvas, hello);
-      }
+      await this.view.setKind(kind);
     } catch (err) {
       console.warn("the view could not start", err);
       this._showMessage("This drive cannot be shown in this browser", "stop",
         "It needs WebGL (3D graphics). Please contact the experimenter.");
-      return;
     }
-    if (this.destroyed || this.viewKind !== kind) {
-      view.dispose?.();
-      return;
-    }
-    this.view?.dispose?.();
-    this.canvas.replaceWith(canvas);
-    this.canvas = canvas;
-    this.view = view;
+    this.canvas = this.view.canvas;
   }
 
   _showBanner(text, kind = "warn") {
@@ -222,7 +197,7 @@ class DriveSession {
   _render = (now) => {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
     this.raf = requestAnimationFrame(this._render);
-    if (!this.view || this.held) return;
+    if (this.held) return;
     const { frameA, frameB, alpha } = this.buffer.sample(now);
     const frame = this.view.draw(frameA, frameB, alpha, { nowMs: now });
     this.lastFrame = frame;
@@ -509,7 +484,7 @@ class DriveSession {
     if (this.destroyed) return;
     this.destroyed = true;
     cancelAnimationFrame(this.raf);
-    this.view?.dispose?.();
+    this.view.dispose();
     if (window.__driveDebug?.owner === this) delete window.__driveDebug;
     for (const t of Object.values(this.timers)) clearTimeout(t);
     window.removeEventListener("keydown", this.onKeyDown, true);

@@ -1,7 +1,9 @@
 // Replay of a stored trial from its ticks, drawn with the participant page's renderer: play, pause,
 // scrub, speed; beside it the trial's outcome, the participant's answers and the trial's events.
 
-import { RoadView, framesAtTime } from "/web/common/road.js";
+import { framesAtTime } from "/web/common/road.js";
+import { SwitchableView } from "/web/common/viewswitch.js";
+import { viewSelect } from "./spectate.js";
 import { get } from "../api.js";
 import { badge, fill, h, kv, num, outcomeBadge, shortId, when, yesNo } from "../dom.js";
 
@@ -44,7 +46,7 @@ export async function render(root, [trialId], ctx) {
   // state.pos is the replayed time [s]; the stored frames carry their own t
   const state = { playing: false, pos: t0, speed: 1, stopped: false, lastMs: null };
 
-  const canvas = h("canvas", { id: "replay-canvas", role: "img", "aria-label": "Replay of the trial, top-down" });
+  const canvas = h("canvas", { id: "replay-canvas", role: "img", "aria-label": "Replay of the trial" });
   const hud = h("div", { class: "hud", id: "replay-hud" });
   const overlay = h("div", { class: "overlay", hidden: frames.length > 0 }, h("div", { class: "box" }, "This trial has no stored ticks."));
   const play = h("button", { type: "button", class: "btn btn-primary", id: "replay-play" }, "Play");
@@ -57,7 +59,13 @@ export async function render(root, [trialId], ctx) {
     h("option", { value: "robot" }, "Follow the robot"),
     h("option", { value: "whole" }, "Whole road"));
   const tickInfo = h("div", { id: "replay-tick" });
-  const view = new RoadView(canvas, d.config);
+  const view = new SwitchableView(canvas, d.config);
+  const viewPick = viewSelect("replay-view", view, (msg) => {
+    overlay.hidden = false;
+    fill(overlay, h("div", { class: "box" }, msg));
+  });
+  viewPick.value = d.config.view ?? "top-down"; // the view the participant drove in
+  viewPick.dispatchEvent(new Event("change"));
 
   const answers = t.answers.length
     ? h("ul", { class: "answers", id: "replay-answers" },
@@ -97,7 +105,7 @@ export async function render(root, [trialId], ctx) {
             : h("p", { class: "muted" }, "none"))),
       h("section", {},
         h("div", { class: "stage" }, canvas, hud, overlay),
-        h("div", { class: "controls" }, play, speed, slider, time, camera),
+        h("div", { class: "controls" }, play, speed, slider, time, camera, viewPick),
         h("p", { class: "muted small" }, "Space: play / pause · ← →: one tick"))),
   );
 
@@ -178,5 +186,6 @@ export async function render(root, [trialId], ctx) {
   return () => {
     state.stopped = true;
     document.removeEventListener("keydown", onKey);
+    view.dispose();
   };
 }

@@ -2,7 +2,8 @@
 // countdown, paused), drawn with the participant page's renderer. Between trials it waits and
 // reconnects when the participant's next trial starts.
 
-import { FrameBuffer, RoadView } from "/web/common/road.js";
+import { FrameBuffer } from "/web/common/road.js";
+import { SwitchableView } from "/web/common/viewswitch.js";
 import { get } from "../api.js";
 import { badge, fill, h, kv, num, shortId } from "../dom.js";
 import { latenessText } from "./live.js";
@@ -22,7 +23,8 @@ export function render(root, [publicId]) {
   );
   const info = h("div", { id: "spectator-info" });
   const state = { ws: null, stopped: false, hello: null, timer: null, lastFrame: null, messages: 0 };
-  const view = new RoadView(canvas, null);
+  const view = new SwitchableView(canvas, null);
+  const viewPick = viewSelect("spectator-view", view, (msg) => say(msg));
   let buffer = new FrameBuffer(0.2);
 
   root.append(
@@ -31,7 +33,8 @@ export function render(root, [publicId]) {
       h("div", { class: "actions" }, h("a", { class: "btn", href: "#/live" }, "All live sessions"))),
     h("div", { class: "viewer" },
       h("section", { class: "panel" }, h("h2", {}, "Session"), info,
-        h("div", { class: "controls" }, h("label", { class: "field" }, h("span", {}, "Camera"), camera))),
+        h("div", { class: "controls" }, h("label", { class: "field" }, h("span", {}, "Camera"), camera),
+          h("label", { class: "field" }, h("span", {}, "View"), viewPick))),
       h("div", { class: "stage" }, canvas, hud, overlay)),
   );
 
@@ -69,6 +72,10 @@ export function render(root, [publicId]) {
       if (msg.type === "hello") {
         state.hello = msg;
         view.setConfig(msg);
+        if (state.hello.view && !viewPick.dataset.touched) {
+          viewPick.value = msg.view; // the participant's own view, until the experimenter picks one
+          viewPick.dispatchEvent(new Event("change"));
+        }
         buffer = new FrameBuffer(msg.tick_s);
         say("");
       } else if (msg.type === "frame") {
@@ -137,6 +144,24 @@ export function render(root, [publicId]) {
     state.stopped = true;
     clearTimeout(state.timer);
     clearTimeout(state.infoTimer);
+    view.dispose();
     if (state.ws) state.ws.close(1000, "left the page");
   };
+}
+
+/** The "View" picker of the spectator and the replay: top-down or first-person (the participant's own
+ * view is the default). `onError(text)` says why the first-person view cannot be shown here. */
+export function viewSelect(id, view, onError) {
+  const pick = h("select", { id, "aria-label": "View" },
+    h("option", { value: "top-down" }, "Top-down"),
+    h("option", { value: "first-person" }, "First-person (driver's seat)"));
+  pick.addEventListener("change", (ev) => {
+    if (ev.isTrusted) pick.dataset.touched = "1";
+    view.setKind(pick.value).catch(() => {
+      onError("The first-person view needs WebGL, which this browser does not offer.");
+      pick.value = "top-down";
+      view.setKind("top-down");
+    });
+  });
+  return pick;
 }
