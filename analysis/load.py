@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from study_protocol.loader import protocol_from_json
-from study_protocol.schema import Protocol
+from study_protocol.schema import VIEWS, Protocol
 
 PARTICIPANT_BOOLS = ("driving_licence", "simulated", "completed")
 TRIAL_BOOLS = ("practice", "simulated", "collision", "human_success", "robot_success")
@@ -195,6 +195,11 @@ def load_export(export_dir: str | Path, *, study_id: str | None = None) -> Expor
         ticks = ticks[ticks["participant_id"].isin(keep)]
 
     trials = _fill_answers(trials, responses)
+    # the view each trial was driven in; exports from before views existed: all top-down
+    trials["view"] = trials["view"].fillna("top-down").astype(str) if "view" in trials.columns else "top-down"
+    bad_views = set(trials["view"]) - set(VIEWS)
+    if bad_views:
+        raise ExportError(f"trials.csv: column view: unknown value(s) {sorted(bad_views)}")
     bad_outcomes = set(trials["outcome"].dropna()) - {"completed", "collision", "timeout", "aborted"}
     if bad_outcomes:
         raise ExportError(f"trials.csv: column outcome: unknown value(s) {sorted(bad_outcomes)}")

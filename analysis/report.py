@@ -52,6 +52,39 @@ class ReportContent:
     level: float
     protocol_source: str = ""
     warnings: list[str] = field(default_factory=list)
+    # view -> the same tables and tests on that view's trials; only when the data has more than one view
+    by_view: dict[str, ViewBlock] = field(default_factory=dict)
+
+
+@dataclass
+class ViewBlock:
+    """The report's tables and the paper's tests on the trials of one view."""
+
+    by_alpha: pd.DataFrame
+    failure_rate: pd.DataFrame
+    answers: pd.DataFrame
+    stats: dict
+    n_trials: int
+    n_participants: int
+
+
+def views_of(trials: pd.DataFrame) -> list[str]:
+    """The views the analysed trials were driven in, the paper's (top-down) first."""
+    present = set(trials["view"]) if "view" in trials.columns and len(trials) else {"top-down"}
+    return sorted(present, key=lambda v: (v != "top-down", v))
+
+
+def _by_view(protocol: Protocol, trials: pd.DataFrame, compare: tuple[float, float]) -> dict[str, ViewBlock]:
+    views = views_of(trials)
+    if len(views) < 2:
+        return {}  # one view: the report is the paper's, nothing added
+    out = {}
+    for v in views:
+        t = trials[trials["view"] == v]
+        out[v] = ViewBlock(by_alpha=by_alpha(protocol, t), failure_rate=failure_rate(protocol, t),
+                           answers=answer_distribution(protocol, t), stats=compute_stats(protocol, t, compare=compare),
+                           n_trials=len(t), n_participants=int(t["participant_id"].nunique()))
+    return out
 
 
 def simulated_only(study: AnalysedStudy) -> int:
@@ -96,8 +129,10 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
         by_alpha=by_alpha(protocol, trials), failure_rate=failure_rate(protocol, trials),
         answers=answer_distribution(protocol, trials), stats=compute_stats(protocol, trials, compare=compare),
         cross_check=cross_check(trials, study.ticks), trajectories=chosen, compare=compare, level=level,
-        protocol_source=protocol_source,
+        protocol_source=protocol_source, by_view=_by_view(protocol, trials, compare),
     )
+    if content.by_view:
+        content.stats["by_view"] = {v: b.stats for v, b in content.by_view.items()}
     content.stats["meta"] = _meta(study, protocol, content)
     return content
 
@@ -125,6 +160,7 @@ def _meta(study: AnalysedStudy, protocol: Protocol, content: ReportContent) -> d
                         "without_ticks": content.cross_check["without_ticks"]},
         "provenance": _provenance(study),
         "safety": _safety_layers(study),
+        "views": views_of(study.trials),
         "collisions": "a collision ends the trial and is a failure of both agents; collided trials have no "
                       "merge time and so leave the merge-time tests",
     }
@@ -254,6 +290,11 @@ def write_report(study: AnalysedStudy, protocol: Protocol, out_dir: str | Path, 
         "report": out / "report.html",
         "figures": out / "figures",
     }
+    if content.by_view:
+        for name in ("by_alpha", "failure_rate", "answers"):
+            paths[f"{name}_by_view"] = out / "tables" / f"{name}_by_view.csv"
+            pd.concat([getattr(b, name).assign(view=v) for v, b in content.by_view.items()],
+                      ignore_index=True).to_csv(paths[f"{name}_by_view"], index=False)
     content.by_alpha.to_csv(paths["by_alpha"], index=False)
     content.failure_rate.to_csv(paths["failure_rate"], index=False)
     content.answers.to_csv(paths["answers"], index=False)
@@ -435,6 +476,33 @@ def _cross_check_html(cc: dict) -> str:
                       "merge (ticks)"], rows, left=3))
 
 
+_VIEW_TITLES = {"top-down": "Top-down view", "first-person": "First-person view"}
+
+
+def _by_view_html(protocol: Protocol, content: ReportContent) -> list[str]:
+    """The split by view: each view's measures, failure rates and answers per alpha, and the paper's tests
+    run on that view's trials alone."""
+    parts = ["<h2 id=\"by-view\">Split by view</h2>",
+             '<p class="note">The trials were driven in more than one view (the protocol\'s [view]); each block '
+             "below holds the tables and the paper's tests on one view's trials alone (tables/*_by_view.csv, "
+             "stats.json \"by_view\").</p>"]
+    parts.append(_table(["view", "trials", "participants"],
+                        [[_VIEW_TITLES.get(v, v), str(b.n_trials), str(b.n_participants)]
+                         for v, b in content.by_view.items()], cls="counts"))
+    for v, b in content.by_view.items():
+        parts.append(f'<h3 id="view-{_e(v)}">{_e(_VIEW_TITLES.get(v, v))}</h3>')
+        parts.append(_by_alpha_table(b.by_alpha[b.by_alpha["road_length_m"] == ALL]))
+        parts.append(_failure_table(b.failure_rate[b.failure_rate["road_length_m"] == ALL]))
+        for col, q in questions(protocol):
+            parts.append(f"<h4>{_e(col.upper())}: {_e(q.text)}</h4>")
+            parts.append(_answers_table(b.answers[(b.answers["road_length_m"] == ALL) & (b.answers["question"] == col)],
+                                        q))
+        parts.append(f"<h4>Tests on the {_e(_VIEW_TITLES.get(v, v).lower())}</h4>")
+        for p in _results_text(b.stats, protocol, content):
+            parts.append(f"<p>{_e(p)}</p>")
+    return parts
+
+
 def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent,
                 figs: dict[str, list[fg.SavedFigure]]) -> str:
     st = content.stats
@@ -526,6 +594,9 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
         parts.append(f"<h4>Tests on the {_e(_road_title(road))}</h4>")
         for p in _results_text(block_stats, protocol, content):
             parts.append(f"<p>{_e(p)}</p>")
+
+    if content.by_view:
+        parts.extend(_by_view_html(protocol, content))
 
     parts.append("<h2 id=\"trajectories\">Trajectories</h2>")
     if figs["trajectories"]:
