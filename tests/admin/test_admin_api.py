@@ -38,7 +38,8 @@ def _create(client, csrf, **body):
 def test_a_study_from_the_shipped_protocol_keeps_its_hash_and_starts_paused(logged_in):
     app, csrf = logged_in
     shipped = app.client.get("/api/admin/protocols").json()
-    assert [p["source"] for p in shipped] == ["shipped: paper"]
+    # the paper's, and the example with the view as a factor (study_protocol/protocols/views/)
+    assert [p["source"] for p in shipped] == ["shipped: paper", "shipped: views"]
     assert shipped[0]["hash"] == protocol_hash(load_protocol())
     r = _create(app.client, csrf, shipped="paper", name="Spring cohort", seed=42)
     assert r.status_code == 201, r.text

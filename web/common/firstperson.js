@@ -57,6 +57,19 @@ const COLOURS = {
   board: "#1f5f2f",
 };
 
+/** Whether WebGL here is drawn by the CPU (no graphics card, or it is blocked). */
+function softwareRenderer() {
+  try {
+    const gl = document.createElement("canvas").getContext("webgl2");
+    const info = gl?.getExtension("WEBGL_debug_renderer_info");
+    const name = info ? String(gl.getParameter(info.UNMASKED_RENDERER_WEBGL)) : "";
+    gl?.getExtension("WEBGL_lose_context")?.loseContext();
+    return /swiftshader|llvmpipe|softpipe|software/i.test(name);
+  } catch {
+    return false;
+  }
+}
+
 function toThree(x, y, height = 0) {
   return new THREE.Vector3(-x, height, -y);
 }
@@ -152,7 +165,9 @@ function boardTexture(text) {
 export class FirstPersonView {
   constructor(canvas, config) {
     this.canvas = canvas;
-    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: false });
+    // Antialiasing (MSAA) halves the frame rate of a software rasteriser (SwiftShader, llvmpipe:
+    // docs/benchmarks.md), so it is on only with a graphics card.
+    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: !softwareRenderer(), preserveDrawingBuffer: false });
     this.renderer.autoClear = false;
     this.renderer.setScissorTest(true);
     this.scene = new THREE.Scene();
@@ -201,16 +216,37 @@ export class FirstPersonView {
     const behind = 80; // road drawn behind the start line (visible in the mirrors) [m]
     const span = lengthM + behind;
     const mid = (lengthM - behind) / 2;
-    w.add(plane(2000, 2000, COLOURS.grass, { x: widthM / 2, y: lengthM / 2, h: -0.02 }));
-    w.add(plane(widthM + 2, span, COLOURS.shoulder, { x: widthM / 2, y: mid, h: -0.01 }));
+    // grass, shoulders and asphalt side by side, never one over another: a software rasteriser's depth
+    // test let the grass beneath show through the road in the mirrors
+    const far = 1000;
+    const sideW = far - 1;
+    w.add(plane(sideW, span + 2 * far, COLOURS.grass, { x: widthM + 1 + sideW / 2, y: mid, h: 0 }));
+    w.add(plane(sideW, span + 2 * far, COLOURS.grass, { x: -1 - sideW / 2, y: mid, h: 0 }));
+    w.add(plane(widthM + 2, far, COLOURS.grass, { x: widthM / 2, y: lengthM + far / 2, h: 0 }));
+    w.add(plane(widthM + 2, far, COLOURS.grass, { x: widthM / 2, y: -behind - far / 2, h: 0 }));
+    for (const x of [-0.5, widthM + 0.5]) w.add(plane(1, span, COLOURS.shoulder, { x, y: mid, h: 0 }));
     w.add(plane(widthM, span, COLOURS.asphalt, { x: widthM / 2, y: mid, h: 0 }));
     // edge lines (solid) and lane dividers (dashed), as on the top-down view
     for (const x of [0.25 + 0.075, widthM - 0.25 - 0.075]) w.add(plane(0.15, span, COLOURS.marking, { x, y: mid, h: 0.01 }));
+    // the dashes: one instanced mesh (one draw call per picture, not one per dash)
+    const dashes = [];
     for (let lane = 1; lane < lanes; lane++) {
       for (let y = -Math.floor(behind / (DASH_M + GAP_M)) * (DASH_M + GAP_M); y < lengthM; y += DASH_M + GAP_M) {
         const y1 = Math.min(y + DASH_M, lengthM);
-        w.add(plane(0.15, y1 - y, COLOURS.marking, { x: lane * laneWidthM, y: (y + y1) / 2, h: 0.01 }));
+        dashes.push({ x: lane * laneWidthM, y: (y + y1) / 2, l: y1 - y });
       }
+    }
+    if (dashes.length) {
+      const geom = new THREE.PlaneGeometry(0.15, 1);
+      geom.rotateX(-Math.PI / 2);
+      const inst = new THREE.InstancedMesh(geom, new THREE.MeshBasicMaterial({ color: COLOURS.marking }), dashes.length);
+      const m = new THREE.Matrix4();
+      dashes.forEach((d, i) => {
+        const p = toThree(d.x, d.y, 0.01);
+        m.makeScale(1, 1, d.l).setPosition(p);
+        inst.setMatrixAt(i, m);
+      });
+      w.add(inst);
     }
     w.add(plane(widthM, 0.5, COLOURS.marking, { x: widthM / 2, y: 0, h: 0.012 })); // start line
     // the end: a chequered band on the road and a red and white barrier across road and shoulders
