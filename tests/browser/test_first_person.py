@@ -29,12 +29,12 @@ def _rgb(colour: str) -> np.ndarray:
 
 
 def _first_person_protocol():
-    """Two short drives in the first-person view (no practice; each stopped by a 14 s time cap at the
-    latest), both cars starting side by side at 15 m/s: one with a selfish robot (alpha 1), which does not
-    hold back when the participant brakes, one with a considerate robot (alpha 0.2), which lets a
-    participant who speeds up pass (balanced: one of each, in either order)."""
+    """Two short drives in the first-person view (no practice; a 25 s time cap at the latest), both cars
+    starting side by side at 15 m/s: one with a selfish robot (alpha 1), which does not hold back when the
+    participant brakes, one with a considerate robot (alpha 0.2), which lets a participant who speeds up
+    pass (balanced: one of each, in either order)."""
     p = quick_protocol(countdown_s=1, symmetric_start=True, trials=2, alphas=[0.2, 1.0], practice_road_m=150.0,
-                       time_cap_s=14.0)
+                       time_cap_s=25.0)
     return p.model_copy(update={
         "conditions": p.conditions.model_copy(update={"road_lengths_m": [150.0]}),
         "schedule": p.schedule.model_copy(update={"practice_trials": 0, "assignment": "balanced"}),
@@ -98,10 +98,11 @@ def _lamp_state(page, where: str, end: str, colour: str) -> str | None:
 
 
 def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, colour: str, lamps: set) -> None:
-    """Hold `key` until the robot is GAP_M ahead of (ahead=True) or behind the participant's car; on the
-    way, whenever the robot signals, add what its lamp's spot shows (lit / dark) to `lamps`: its rear lamp
-    through the windscreen (ahead), its front lamp in the mirrors (behind)."""
-    where, end = (("main",), "rear") if ahead else (("rear", "left", "right"), "front")
+    """Hold `key` until the robot is GAP_M ahead of (ahead=True) or behind the participant's car. On the
+    way, the first time the robot signals with its lamp in a picture (its rear lamp through the windscreen
+    when ahead, its front lamp in a mirror when behind), add what the lamp's spot shows over time to
+    `lamps` (`_blink_states`)."""
+    pictures, end = (("main",), "rear") if ahead else (("rear", "left", "right"), "front")
     page.keyboard.down(key)
     try:
         stop = time.monotonic() + timeout_s
@@ -111,11 +112,12 @@ def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, colour: str, 
                 gap = f["robot"]["y"] - f["human"]["y"]
                 if (gap > GAP_M) if ahead else (gap < -GAP_M):
                     return
-                if f.get("robot_signal"):
-                    for w in where:
-                        state = _lamp_state(page, w, end, colour)
-                        if state:
-                            lamps.add(state)
+                if f.get("robot_signal") and not lamps and (gap > 0) == ahead:
+                    for where in pictures:
+                        look = _look(page, where, end)
+                        _go_on(page)
+                        if look and look[end]:
+                            lamps |= _blink_states(page, where, end, colour)
                             break
             page.wait_for_timeout(60)
         raise AssertionError(f"the other car never got {'ahead' if ahead else 'behind'} with {key} held: {f}")
@@ -123,11 +125,34 @@ def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, colour: str, 
         page.keyboard.up(key)
 
 
+def _blink_states(page, where: str, end: str, colour: str) -> set[str]:
+    """With the drawn state frozen where the robot signals and its lamp (`end`) is in picture `where`,
+    what the lamp's spot shows over 1.6 s of drawing (more than two blink periods): the blink is the
+    renderer's, by the clock."""
+    page.evaluate("() => window.__driveDebug.freeze(true)")
+    seen: set[str] = set()
+    try:
+        stop = time.monotonic() + 1.6
+        while time.monotonic() < stop:
+            state = _lamp_state(page, where, end, colour)
+            if state:
+                seen.add(state)
+            page.wait_for_timeout(40)
+    finally:
+        page.evaluate("() => window.__driveDebug.freeze(false)")
+    return seen
+
+
 def _mirror_showing_robot(page) -> str:
+    """The mirror showing the middle of the robot car's front, at least 6 px inside its frame."""
     for mirror in ("rear", "left", "right"):
         look = _look(page, mirror, "front")
+        rect = page.evaluate("([m]) => window.__driveDebug.view.rects[m]", [mirror])
         _go_on(page)
-        if look and look["centre"]:
+        c = look and look["centre"]
+        inside = c and (rect["x"] + 6 <= c["x"] <= rect["x"] + rect["w"] - 6
+                        and rect["y"] + 6 <= c["y"] <= rect["y"] + rect["h"] - 6)
+        if inside:
             return mirror
     raise AssertionError(f"the car behind is in no mirror: {page.evaluate(FRAME)}")
 
@@ -165,7 +190,10 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
     lamps, seen = set(), set()
     for index in (0, 1):
         if index:
-            page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=30_000)  # the drive's end
+            # on to the end of the road (the drive ends when both cars have left it, or at the time cap)
+            page.keyboard.down("ArrowUp")
+            page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=45_000)
+            page.keyboard.up("ArrowUp")
             page.click('.answer[data-q="q1"][data-value="1"]')
             page.click('.answer[data-q="q2"][data-value="1"]')
             page.click("#answers-submit")
@@ -179,12 +207,12 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
         assert view == "first-person"
         if alpha == 1.0:
             # brake: the selfish robot passes, ahead through the windscreen (signalling, to move over)
-            _hold_key_until(page, "ArrowDown", ahead=True, timeout_s=10, colour=colour, lamps=lamps)
+            _hold_key_until(page, "ArrowDown", ahead=True, timeout_s=12, colour=colour, lamps=lamps)
             _check_car(page, "main", colour, "rear")
             seen.add("ahead")
         else:
             # speed up: the considerate robot drops behind, into a mirror (the rear-view one or a side one)
-            _hold_key_until(page, "ArrowUp", ahead=False, timeout_s=10, colour=colour, lamps=lamps)
+            _hold_key_until(page, "ArrowUp", ahead=False, timeout_s=12, colour=colour, lamps=lamps)
             _check_car(page, _mirror_showing_robot(page), colour, "front")
             seen.add("behind")
     assert seen == {"ahead", "behind"}

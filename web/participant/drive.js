@@ -4,8 +4,9 @@
 // the first-person view). Both draw the same interpolated frames (FrameBuffer).
 //
 // Test hook: with `debug=view` in the page's query string, `window.__driveDebug` gives the view
-// drawing now, the frame it drew last, and hold(true|false) to stop and restart the drawing (the
-// drive goes on), so a test can read the picture against the state it shows.
+// drawing now, the frame it drew last, hold(true|false) to stop and restart the drawing (the drive
+// goes on), so a test can read the picture against the state it shows, and freeze(true|false) to
+// keep drawing the same state as time goes on (the indicator's blink is a function of time).
 
 import { FrameBuffer } from "/web/common/road.js";
 import { SwitchableView } from "/web/common/viewswitch.js";
@@ -73,6 +74,7 @@ class DriveSession {
     this.view = new SwitchableView(this.canvas, null, VIEW_LABELS);
     this.lastFrame = null;
     this.held = false;
+    this.frozen = null; // test hook: the sample drawn over and over
     if (new URLSearchParams(location.search).get("debug") === "view") {
       const session = this;
       window.__driveDebug = {
@@ -81,6 +83,7 @@ class DriveSession {
         get viewKind() { return session.view.kind; },
         get frame() { return session.lastFrame; },
         hold(on) { session.held = !!on; },
+        freeze(on) { session.frozen = on ? session.buffer.sample(performance.now()) : null; },
       };
     }
     this.buffer = new FrameBuffer(0.2);
@@ -198,7 +201,7 @@ class DriveSession {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
     this.raf = requestAnimationFrame(this._render);
     if (this.held) return;
-    const { frameA, frameB, alpha } = this.buffer.sample(now);
+    const { frameA, frameB, alpha } = this.frozen ?? this.buffer.sample(now);
     const frame = this.view.draw(frameA, frameB, alpha, { nowMs: now });
     this.lastFrame = frame;
     this._updateHud(frame);
