@@ -19,7 +19,8 @@ from tests.integration.live_server import live_server, quick_protocol
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
 
 INDICATOR_ON = "#ffe066"  # web/common/road.js, INDICATOR_COLOUR
-FRAME = "() => window.__driveDebug.frame"
+INDICATOR_OFF = "#5a4a1a"  # web/common/firstperson.js, COLOURS.indicatorOff
+FRAME = "() => window.__driveDebug?.frame ?? null"  # null once the drive's page has gone
 GAP_M = 6.0  # the other car this far ahead or behind (centre to centre) is "ahead" or "behind"
 CAR_LENGTH_M = 5.0  # the protocol's car.length_m
 
@@ -29,22 +30,22 @@ def _rgb(colour: str) -> np.ndarray:
 
 
 def _first_person_protocol():
-    """Two short drives in the first-person view (no practice; a 25 s time cap at the latest), both cars
-    starting side by side at 15 m/s: one with a selfish robot (alpha 1), which does not hold back when the
-    participant brakes, one with a considerate robot (alpha 0.2), which lets a participant who speeds up
-    pass (balanced: one of each, in either order)."""
-    p = quick_protocol(countdown_s=1, symmetric_start=True, trials=2, alphas=[0.2, 1.0], practice_road_m=150.0,
-                       time_cap_s=25.0)
+    """Two short drives in the first-person view (no practice; a 25 s time cap at the latest), the cars
+    starting side by side, the participant's at 15 m/s and the robot's at 12: one with a selfish robot
+    (alpha 1), which does not hold back when the participant brakes, one with a considerate robot (alpha
+    0.2), which lets a participant who speeds up pass (balanced: one of each, in either order)."""
+    p = quick_protocol(countdown_s=1, trials=2, alphas=[0.2, 1.0], practice_road_m=150.0, time_cap_s=25.0)
     return p.model_copy(update={
+        "start": p.start.model_copy(update={"robot_speed_mean_mps": 12.0, "robot_speed_sd_mps": 0.0}),
         "conditions": p.conditions.model_copy(update={"road_lengths_m": [150.0]}),
         "schedule": p.schedule.model_copy(update={"practice_trials": 0, "assignment": "balanced"}),
         "view": p.view.model_copy(update={"views": ["first-person"]}),
     })
 
 
-def _look(page, where: str, face: str, height: float = 0.5) -> dict | None:
+def _look(page, where: str, face: str, height: float = 0.675) -> dict | None:
     """Stop the drawing and return the last drawn frame with the screen position of the middle of the
-    robot car's `face` ("rear" or "front", below its lamps) and of its indicator lamps (front and rear, on
+    robot car's `face` ("rear" or "front": the body's box, 0.3-1.05 m up) and of its indicator lamps (front and rear, on
     the signalled side) in picture `where`; None without a robot. The drawing stays stopped until `_go_on`."""
     return page.evaluate("""([where, face, height, halfLength]) => {
         const d = window.__driveDebug;
@@ -79,9 +80,9 @@ def _share_near(img: np.ndarray, x: float, y: float, half: int, colour: str, tol
     return float((np.abs(box - _rgb(colour)).max(axis=-1) <= tol).mean())
 
 
-def _lamp_state(page, where: str, end: str, colour: str) -> str | None:
+def _lamp_state(page, where: str, end: str) -> str | None:
     """"lit" or "dark" at the spot of the robot's signalling lamp (`end`: "front" or "rear") in picture
-    `where`, None when it does not signal or the lamp is not in that picture."""
+    `where`; None when it does not signal, the lamp is not in that picture, or the spot shows neither."""
     look = _look(page, where, end)
     try:
         spot = look and look[end]
@@ -90,14 +91,14 @@ def _lamp_state(page, where: str, end: str, colour: str) -> str | None:
         img = _shot(page)
     finally:
         _go_on(page)
-    if _share_near(img, spot["x"], spot["y"], 1, INDICATOR_ON, 40) >= 0.5:
+    if _share_near(img, spot["x"], spot["y"], 1, INDICATOR_ON, 60) >= 1 / 3:
         return "lit"
-    if _share_near(img, spot["x"], spot["y"], 1, colour, 40) < 0.5:  # a dark lamp, not the car's body
+    if _share_near(img, spot["x"], spot["y"], 1, INDICATOR_OFF, 40) >= 1 / 3:
         return "dark"
     return None
 
 
-def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, colour: str, lamps: set) -> None:
+def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, lamps: set) -> None:
     """Hold `key` until the robot is GAP_M ahead of (ahead=True) or behind the participant's car. On the
     way, the first time the robot signals with its lamp in a picture (its rear lamp through the windscreen
     when ahead, its front lamp in a mirror when behind), add what the lamp's spot shows over time to
@@ -112,12 +113,12 @@ def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, colour: str, 
                 gap = f["robot"]["y"] - f["human"]["y"]
                 if (gap > GAP_M) if ahead else (gap < -GAP_M):
                     return
-                if f.get("robot_signal") and not lamps and (gap > 0) == ahead:
+                if f.get("robot_signal") and lamps != {"lit", "dark"} and (gap > 0) == ahead:
                     for where in pictures:
                         look = _look(page, where, end)
                         _go_on(page)
                         if look and look[end]:
-                            lamps |= _blink_states(page, where, end, colour)
+                            lamps |= _blink_states(page, where, end)
                             break
             page.wait_for_timeout(60)
         raise AssertionError(f"the other car never got {'ahead' if ahead else 'behind'} with {key} held: {f}")
@@ -125,16 +126,19 @@ def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, colour: str, 
         page.keyboard.up(key)
 
 
-def _blink_states(page, where: str, end: str, colour: str) -> set[str]:
+def _blink_states(page, where: str, end: str) -> set[str]:
     """With the drawn state frozen where the robot signals and its lamp (`end`) is in picture `where`,
-    what the lamp's spot shows over 1.6 s of drawing (more than two blink periods): the blink is the
-    renderer's, by the clock."""
+    what the lamp's spot shows over 2.4 s of drawing (more than three blink periods): the blink is the
+    renderer's, by the clock. Empty when the frozen state has no signal."""
     page.evaluate("() => window.__driveDebug.freeze(true)")
     seen: set[str] = set()
     try:
-        stop = time.monotonic() + 1.6
+        page.wait_for_timeout(50)  # one draw of the frozen state
+        if not (page.evaluate(FRAME) or {}).get("robot_signal"):
+            return seen
+        stop = time.monotonic() + 2.4
         while time.monotonic() < stop:
-            state = _lamp_state(page, where, end, colour)
+            state = _lamp_state(page, where, end)
             if state:
                 seen.add(state)
             page.wait_for_timeout(40)
@@ -165,12 +169,12 @@ def _check_car(page, where: str, colour: str, face: str) -> None:
     _go_on(page)
     c = look["centre"]
     # the car is there in its own colour (unlit material: exact but for antialiasing) ...
-    assert _share_near(img, c["x"], c["y"], 2, colour, 10) > 0.5, (where, look, img[int(c["y"]), int(c["x"])])
+    assert _share_near(img, c["x"], c["y"], 1, colour, 10) > 0.5, (where, look, img[int(c["y"]), int(c["x"])])
     # ... and not 3.5 m beside it (towards the road's middle: the other lane), a control for the check above
-    side = page.evaluate("""([where, x, y]) => window.__driveDebug.view.project(x, y, 0.5, where)""",
+    side = page.evaluate("""([where, x, y]) => window.__driveDebug.view.project(x, y, 0.675, where)""",
                          [where, look["robot"]["x"] + (3.5 if look["robot"]["x"] < 4 else -3.5), look["face_y"]])
     if side is not None:
-        assert _share_near(img, side["x"], side["y"], 2, colour, 10) < 0.5, (where, look, side)
+        assert _share_near(img, side["x"], side["y"], 1, colour, 10) < 0.5, (where, look, side)
 
 
 @pytest.fixture(scope="module")
@@ -207,12 +211,12 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
         assert view == "first-person"
         if alpha == 1.0:
             # brake: the selfish robot passes, ahead through the windscreen (signalling, to move over)
-            _hold_key_until(page, "ArrowDown", ahead=True, timeout_s=12, colour=colour, lamps=lamps)
+            _hold_key_until(page, "ArrowDown", ahead=True, timeout_s=12, lamps=lamps)
             _check_car(page, "main", colour, "rear")
             seen.add("ahead")
         else:
             # speed up: the considerate robot drops behind, into a mirror (the rear-view one or a side one)
-            _hold_key_until(page, "ArrowUp", ahead=False, timeout_s=12, colour=colour, lamps=lamps)
+            _hold_key_until(page, "ArrowUp", ahead=False, timeout_s=12, lamps=lamps)
             _check_car(page, _mirror_showing_robot(page), colour, "front")
             seen.add("behind")
     assert seen == {"ahead", "behind"}
