@@ -519,6 +519,14 @@ export class FirstPersonView {
   }
 
   dispose() {
+    // give the WebGL context back at once: a study makes one per drive, and browsers keep only a few
+    this.world?.traverse((o) => {
+      o.geometry?.dispose();
+      o.material?.map?.dispose();
+      o.material?.dispose();
+    });
+    this.speedoTexture.dispose();
     this.renderer.dispose();
+    this.renderer.forceContextLoss();
   }
 }
