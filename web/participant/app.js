@@ -4,6 +4,7 @@
 import { ApiError, createApi } from "./api.js";
 import { focusElement } from "./dom.js";
 import { createDriveView } from "./drive.js";
+import { webglAvailable } from "/web/common/webgl.js";
 import { createStore } from "./store.js";
 import {
   consentView,
@@ -112,9 +113,17 @@ function showMessage(kind, detail) {
 
 let lastState = null;
 
+// A study that shows the first-person view needs WebGL: a browser without it is told at once (before
+// consent), never shown a blank canvas in the middle of the study.
+const NEEDS_NO_DRIVE = new Set(["debrief", "screened_out", "declined", ...LEFT_STEPS]);
+
 function render(state, { force = false } = {}) {
   lastState = state;
   withdrawEl.hidden = LEFT_STEPS.has(state.step);
+  if ((state.views ?? []).includes("first-person") && !NEEDS_NO_DRIVE.has(state.step) && !webglAvailable()) {
+    showMessage("no_webgl");
+    return;
+  }
   const key = `${state.step}:${state.trial_index ?? ""}`;
   // A running drive stays as it is when the same state comes again (it holds the WebSocket).
   if (!force && current?.key === key && state.step === "trial") return;

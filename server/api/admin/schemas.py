@@ -284,6 +284,7 @@ class TrialRow(BaseModel):
     robot_colour: str
     planner_mode: str
     world: str
+    view: str
     safety: str | None = None  # the safety layer that ran (None: stored before the layer existed)
     outcome: str | None
     collision: bool | None
@@ -317,6 +318,7 @@ class ReplayConfig(BaseModel):
     robot: dict
     tick_s: float
     estimator_grid: list[float] = []  # the alpha_H values of ticks["estimate"] (the robot's posterior)
+    view: str = "top-down"  # the view the trial was driven in; the replay can show either
 
 
 class TrialDetailOut(BaseModel):
