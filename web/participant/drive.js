@@ -1,8 +1,16 @@
 // The driving step: the WebSocket of docs/protocol.md ("Driving"), the keyboard, and the render
-// loop that draws the road with web/common/road.js at the display's frame rate.
+// loop that draws the road at the display's frame rate: top-down with web/common/road.js, or from the
+// driver's seat with web/common/firstperson.js (WebGL; loaded only when a trial's `hello` asks for
+// the first-person view). Both draw the same interpolated frames (FrameBuffer).
+//
+// Test hook: with `debug=view` in the page's query string, `window.__driveDebug` gives the view
+// drawing now, the frame it drew last, hold(true|false) to stop and restart the drawing (the drive
+// goes on), so a test can read the picture against the state it shows, and freeze(true|false) to
+// keep drawing the same state as time goes on (the indicator's blink is a function of time).
 
 import { jitter } from "/web/common/backoff.js";
-import { FrameBuffer, RoadView } from "/web/common/road.js";
+import { FrameBuffer } from "/web/common/road.js";
+import { SwitchableView } from "/web/common/viewswitch.js";
 import { h } from "./dom.js";
 import { KeySender, arrowOf } from "./keys.js";
 import { ClientMeter, PING_EVERY_MS } from "./measure.js";
@@ -14,6 +22,10 @@ const RESTORED_BANNER_MS = 4000;
 const END_MESSAGE_MS = 1200; // how long the end-of-drive message shows before the next step
 const COUNTDOWN_FALLBACK_MS = 1600;
 const GO_MS = 700;
+const VIEW_LABELS = {
+  "top-down": "Top-down view of the road: your white car and the other car",
+  "first-person": "View from the driver's seat of your car: the road ahead, the other car, three mirrors and the speedometer",
+};
 
 // What ended the drive, in words true for every way it can end: nothing here says whether anyone
 // reached their lane ("completed" only means both cars have passed the end of the road).
@@ -62,7 +74,21 @@ class DriveSession {
     this.meter = new ClientMeter();
 
     this._build(title);
-    this.view = new RoadView(this.canvas, null);
+    this.view = new SwitchableView(this.canvas, null, VIEW_LABELS);
+    this.lastFrame = null;
+    this.held = false;
+    this.frozen = null; // test hook: the sample drawn over and over
+    if (new URLSearchParams(location.search).get("debug") === "view") {
+      const session = this;
+      window.__driveDebug = {
+        owner: session,
+        get view() { return session.view.view; },
+        get viewKind() { return session.view.kind; },
+        get frame() { return session.lastFrame; },
+        hold(on) { session.held = !!on; },
+        freeze(on) { session.frozen = on ? session.buffer.sample(performance.now()) : null; },
+      };
+    }
     this.buffer = new FrameBuffer(0.2);
     this.keys = new KeySender((msg) => this._send(msg), { maxPerSecond: 30 });
     this._bindInput();
@@ -82,15 +108,11 @@ class DriveSession {
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Distance to the end of the road: "), this.distanceEl),
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Speed: "), this.speedEl),
     );
-    this.canvas = h("canvas", {
-      id: "road",
-      role: "img",
-      "aria-label": "Top-down view of the road: your white car and the other car",
-    });
+    this.canvas = h("canvas", { id: "road", role: "img" });
     this.countdownEl = h("div", { class: "countdown", id: "countdown", "aria-live": "assertive", hidden: true });
     this.bannerEl = h("div", { class: "banner", id: "banner", role: "status", "aria-live": "polite", hidden: true });
     this.messageEl = h("div", { class: "drive-message", id: "drive-message", "aria-live": "polite", hidden: true });
-    const stage = h("div", { class: "stage" }, this.canvas, hud, this.bannerEl, this.countdownEl, this.messageEl);
+    this.stageEl = h("div", { class: "stage" }, this.canvas, hud, this.bannerEl, this.countdownEl, this.messageEl);
     const hint = h(
       "p",
       { class: "hint", id: "drive-hint" },
@@ -98,8 +120,21 @@ class DriveSession {
       h("span", { class: "hint-item" }, h("kbd", {}, "↓"), " slower"),
       h("span", { class: "hint-item" }, h("kbd", {}, "←"), " ", h("kbd", {}, "→"), " change lane"),
     );
-    this.el = h("section", { class: "drive", "aria-labelledby": "drive-title" }, this.titleEl, stage, hint);
+    this.el = h("section", { class: "drive", "aria-labelledby": "drive-title" }, this.titleEl, this.stageEl, hint);
     this._showMessage("Connecting to the drive…", "quiet");
+  }
+
+  /** Draw with the view the trial asks for (a new canvas when it changes). */
+  async _useView(kind, hello) {
+    this.view.setConfig(hello);
+    try {
+      await this.view.setKind(kind);
+    } catch (err) {
+      console.warn("the view could not start", err);
+      this._showMessage("This drive cannot be shown in this browser", "stop",
+        "It needs WebGL (3D graphics). Please contact the experimenter.");
+    }
+    this.canvas = this.view.canvas;
   }
 
   _showBanner(text, kind = "warn") {
@@ -169,8 +204,10 @@ class DriveSession {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
     this.raf = requestAnimationFrame(this._render);
     this.meter.frame(now);
-    const { frameA, frameB, alpha } = this.buffer.sample(now);
+    if (this.held) return;
+    const { frameA, frameB, alpha } = this.frozen ?? this.buffer.sample(now);
     const frame = this.view.draw(frameA, frameB, alpha, { nowMs: now });
+    this.lastFrame = frame;
     this._updateHud(frame);
   };
 
@@ -325,7 +362,7 @@ class DriveSession {
     this.lost = false;
     this.reconnectAttempt = 0;
     this.trialIndex = hello.trial_index;
-    this.view.setConfig(hello);
+    this._useView(hello.view === "first-person" ? "first-person" : "top-down", hello);
     this.buffer = new FrameBuffer(hello.tick_s ?? 0.2);
     this._hideMessage();
     this._hideCountdown();
@@ -469,6 +506,8 @@ class DriveSession {
     cancelAnimationFrame(this.raf);
     clearInterval(this.pingTimer);
     this.meter.destroy();
+    this.view.dispose();
+    if (window.__driveDebug?.owner === this) delete window.__driveDebug;
     for (const t of Object.values(this.timers)) clearTimeout(t);
     window.removeEventListener("keydown", this.onKeyDown, true);
     window.removeEventListener("keyup", this.onKeyUp, true);
