@@ -9,12 +9,10 @@ participants.csv; the estimate columns `estimate_mean`, `robot_alpha`, `adaptive
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pandas as pd
 
-from analysis.measures import failure_row, summary_row
+from analysis.measures import failure_row, robot_condition, summary_row
 from study_protocol.schema import Protocol
 
 AT_S = 5.0  # [s] the estimate is judged after this much driving
@@ -22,16 +20,9 @@ WITHIN = 0.2  # an estimate this close to the truth counts as found
 
 
 def levels(trials: pd.DataFrame) -> pd.Series:
-    """Each trial's alpha level: its alpha, or `adaptive-<rule>` (fixed: `adaptive-fixed-<alpha>`)."""
-    rule = trials["adaptive_rule"] if "adaptive_rule" in trials.columns else pd.Series(None, index=trials.index)
-
-    def one(alpha, r):
-        if r is None or (isinstance(r, float) and math.isnan(r)) or r == "":
-            return round(float(alpha), 9)
-        return f"adaptive-{r}" + (f"-{float(alpha):g}" if r == "fixed" else "")
-
-    return pd.Series([one(a, r) for a, r in zip(trials["alpha"], rule, strict=True)], index=trials.index,
-                     dtype=object)
+    """Each trial's alpha level: its alpha, or `adaptive-<rule>` (fixed: `adaptive-fixed-<alpha>`)
+    (analysis.measures.robot_condition)."""
+    return robot_condition(trials)
 
 
 def level_order(protocol: Protocol, trials: pd.DataFrame) -> list:

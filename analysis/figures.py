@@ -49,17 +49,37 @@ def _no_data(ax, text: str = "no data") -> None:
     ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="#777777")
 
 
+def _tick(level) -> str:
+    """A robot condition as an axis tick: a fixed alpha as a number, an adaptive one by its rule."""
+    return str(level).replace("adaptive-", "adaptive\n") if isinstance(level, str) else f"{float(level):g}"
+
+
 def measure_by_alpha(table: pd.DataFrame, measure: str, ylabel: str, title: str) -> Figure:
     """Mean per alpha for both agents, with a band of one standard error (rows of one road block).
 
-    `measure` is "reward" or "merge_time"; the table is analysis.measures.by_alpha's."""
-    fig = Figure(figsize=(6.0, 4.0))
+    `measure` is "reward" or "merge_time"; the table is analysis.measures.by_alpha's. Adaptive conditions
+    (rows whose `alpha` is a label) are points with error bars after the fixed alphas, not on the line:
+    their robot's alpha was no single number."""
+    adaptive_rows = table["alpha"].map(lambda a: isinstance(a, str))
+    adaptive, table = table[adaptive_rows], table[~adaptive_rows]
+    fig = Figure(figsize=(6.0 + 0.6 * len(adaptive), 4.0))
     ax = fig.add_subplot()
     any_data = False
+    fixed_x = table["alpha"].to_numpy(dtype=float)
+    step = float(np.min(np.diff(np.sort(fixed_x)))) if len(fixed_x) > 1 else 0.2
+    start = float(np.max(fixed_x)) if len(fixed_x) else 0.0
+    adaptive_x = start + step * (1.5 + np.arange(len(adaptive)))
     for agent in AGENTS:
         mean_col = f"{agent}_{measure}_mean" + ("_s" if measure == "merge_time" else "")
         se_col = f"{agent}_{measure}_se" + ("_s" if measure == "merge_time" else "")
-        a = table["alpha"].to_numpy(dtype=float)
+        if len(adaptive):
+            am = pd.to_numeric(adaptive[mean_col], errors="coerce").to_numpy(dtype=float)
+            ase = pd.to_numeric(adaptive[se_col], errors="coerce").to_numpy(dtype=float)
+            has = ~np.isnan(am)
+            any_data = any_data or bool(has.any())
+            ax.errorbar(adaptive_x[has], am[has], yerr=np.nan_to_num(ase[has]), fmt="s",
+                        color=AGENT_COLOURS[agent], markersize=5, elinewidth=0.8, capsize=2)
+        a = fixed_x
         m = pd.to_numeric(table[mean_col], errors="coerce").to_numpy(dtype=float)
         se = pd.to_numeric(table[se_col], errors="coerce").to_numpy(dtype=float)
         has = ~np.isnan(m)
@@ -76,7 +96,12 @@ def measure_by_alpha(table: pd.DataFrame, measure: str, ylabel: str, title: str)
     ax.set_xlabel("selfishness factor α")
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
-    ax.set_xticks(table["alpha"].to_numpy(dtype=float))
+    if len(adaptive):
+        ax.axvline(start + step * 0.75, color="#999999", linewidth=0.8)
+        ax.set_xticks([*fixed_x, *adaptive_x], [_tick(a) for a in [*fixed_x, *adaptive["alpha"]]])
+        ax.set_xlabel("selfishness factor α, then the adaptive robots")
+    else:
+        ax.set_xticks(fixed_x)
     if any_data:
         ax.legend(frameon=False)
     else:
@@ -98,7 +123,7 @@ def failure_rate_figure(table: pd.DataFrame, title: str) -> Figure:
     for i, (col, label, colour) in enumerate(kinds):
         vals = pd.to_numeric(rows[col], errors="coerce").fillna(0).to_numpy(dtype=float)
         ax.bar(x + (i - (len(kinds) - 1) / 2) * width, vals, width, label=label, color=colour)
-    ax.set_xticks(x, [f"{float(a):g}\n(n={int(n)})" for a, n in zip(rows["alpha"], rows["n_trials"], strict=True)])
+    ax.set_xticks(x, [f"{_tick(a)}\n(n={int(n)})" for a, n in zip(rows["alpha"], rows["n_trials"], strict=True)])
     ax.set_xlabel("selfishness factor α (analysed trials)")
     ax.set_ylabel("fraction of trials")
     ax.set_ylim(0, 1)
@@ -123,7 +148,7 @@ def answers_figure(dist: pd.DataFrame, q: Question, title: str) -> Figure:
     for xi, n in zip(x, answered, strict=True):
         if n == 0:
             ax.text(xi, 0.5, "no\nanswers", ha="center", va="center", fontsize=7, color="#777777")
-    ax.set_xticks(x, [f"{float(a):g}\n(n={int(n)})" for a, n in zip(dist["alpha"], answered, strict=True)])
+    ax.set_xticks(x, [f"{_tick(a)}\n(n={int(n)})" for a, n in zip(dist["alpha"], answered, strict=True)])
     ax.set_ylim(0, 1)
     ax.set_xlabel("selfishness factor α (answered trials)")
     ax.set_ylabel("share of answers")

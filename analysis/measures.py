@@ -28,11 +28,60 @@ def questions(protocol: Protocol) -> list[tuple[str, Question]]:
     return [(f"q{i + 1}", q) for i, q in enumerate(protocol.questionnaire)]
 
 
+def is_adaptive(trials: pd.DataFrame) -> pd.Series:
+    """Trials of adaptive conditions: their robot's alpha followed its estimate of the participant's
+    selfishness by `adaptive_rule`, so their stored `alpha` (the robot's alpha at the start) is no level."""
+    if "adaptive_rule" not in trials.columns:
+        return pd.Series(False, index=trials.index, dtype=bool)
+    rule = trials["adaptive_rule"]
+    return (rule.notna() & (rule.astype(str).str.strip() != "")).astype(bool)
+
+
+def _condition(alpha, rule) -> float | str:
+    if rule is None or (isinstance(rule, float) and math.isnan(rule)) or str(rule).strip() == "":
+        return round(float(alpha), 9)
+    rule = str(rule).strip()
+    # the label of study_protocol.schema.Adaptive: adaptive-<rule>, the fixed rule with its alpha
+    return f"adaptive-{rule}" + (f"-{float(alpha):g}" if rule == "fixed" else "")
+
+
+def robot_condition(trials: pd.DataFrame) -> pd.Series:
+    """Each trial's robot condition, the level of the alpha factor: its alpha (a float) for a fixed
+    robot, or the adaptive condition's label (`adaptive-complement`, `adaptive-match`,
+    `adaptive-fixed-<alpha>`) from trials.csv's `adaptive_rule`."""
+    rule = trials["adaptive_rule"] if "adaptive_rule" in trials.columns else pd.Series(None, index=trials.index)
+    return pd.Series([_condition(a, r) for a, r in zip(trials["alpha"], rule, strict=True)], index=trials.index,
+                     dtype=object)
+
+
+def fixed_trials(trials: pd.DataFrame) -> pd.DataFrame:
+    """The trials of fixed-alpha robots: what the paper's tests over alpha as a number are run on."""
+    return trials[~is_adaptive(trials)]
+
+
 def alpha_levels(protocol: Protocol, trials: pd.DataFrame) -> list[float]:
-    """The protocol's selfishness factors, then any others found in the data (sorted)."""
+    """The protocol's selfishness factors, then any others found in the fixed-alpha trials (sorted)."""
     levels = [round(float(a), 9) for a in protocol.conditions.alphas]
-    extra = sorted({round(float(a), 9) for a in trials["alpha"].dropna()} - set(levels))
+    extra = sorted({round(float(a), 9) for a in fixed_trials(trials)["alpha"].dropna()} - set(levels))
     return levels + extra
+
+
+def adaptive_levels(protocol: Protocol, trials: pd.DataFrame) -> list[str]:
+    """The protocol's adaptive conditions that are in the data, then any others found there (sorted)."""
+    found = set(robot_condition(trials[is_adaptive(trials)]))
+    known = [a.label for a in protocol.conditions.adaptive if a.label in found]
+    return known + sorted(found - set(known))
+
+
+def condition_levels(protocol: Protocol, trials: pd.DataFrame) -> list[float | str]:
+    """Every level of the robot condition: the fixed alphas (alpha_levels), then the adaptive conditions
+    found in the data. Without adaptive trials these are exactly the paper's alpha levels."""
+    return alpha_levels(protocol, trials) + adaptive_levels(protocol, trials)
+
+
+def condition_label(level: float | str) -> str:
+    """A level as the tables and figures print it: 0.6 -> "0.6", adaptive labels as they are."""
+    return level if isinstance(level, str) else f"{float(level):g}"
 
 
 def road_levels(protocol: Protocol, trials: pd.DataFrame) -> list[float]:
@@ -73,7 +122,8 @@ def merge_times(trials: pd.DataFrame, agent: str) -> pd.DataFrame:
     """The successful trials of `agent` with their merge time (rows: participant, alpha, road, time)."""
     col = f"{agent}_merge_time_s"
     ok = trials[trials[f"{agent}_success"].astype(bool) & trials[col].notna()]
-    return ok[["participant_id", "trial_index", "alpha", "road_length_m", col]].rename(
+    return ok[["participant_id", "trial_index", "alpha", "road_length_m", col]].assign(
+        robot_condition=robot_condition(ok)).rename(
         columns={col: "merge_time_s"})
 
 
@@ -93,11 +143,13 @@ def summary_row(trials: pd.DataFrame) -> dict:
 
 
 def by_alpha(protocol: Protocol, trials: pd.DataFrame) -> pd.DataFrame:
-    """One row per (road length or "all", alpha): the paper's reward and merge-time table."""
+    """One row per (road length or "all", robot condition): the paper's reward and merge-time table.
+    `alpha` holds the condition: a fixed alpha, or an adaptive label after the fixed ones."""
     rows = []
+    cond = robot_condition(trials)
     for road, sub in road_subsets(protocol, trials):
-        for a in alpha_levels(protocol, trials):
-            rows.append({"road_length_m": road, "alpha": a, **summary_row(sub[sub["alpha"] == a])})
+        for a in condition_levels(protocol, trials):
+            rows.append({"road_length_m": road, "alpha": a, **summary_row(sub[cond.loc[sub.index] == a])})
     return pd.DataFrame(rows)
 
 
@@ -120,24 +172,28 @@ def failure_row(trials: pd.DataFrame) -> dict:
 
 def failure_rate(protocol: Protocol, trials: pd.DataFrame) -> pd.DataFrame:
     """Per (road length or "all", alpha): fraction of analysed trials where the human failed, the robot
-    failed, both failed, and the cars collided; an "all" alpha row closes each road block."""
+    failed, both failed, and the cars collided; an "all" alpha row closes each road block. Adaptive
+    conditions are levels after the fixed alphas (robot_condition)."""
     rows = []
+    cond = robot_condition(trials)
     for road, sub in road_subsets(protocol, trials):
-        for a in alpha_levels(protocol, trials):
-            rows.append({"road_length_m": road, "alpha": a, **failure_row(sub[sub["alpha"] == a])})
+        for a in condition_levels(protocol, trials):
+            rows.append({"road_length_m": road, "alpha": a, **failure_row(sub[cond.loc[sub.index] == a])})
         rows.append({"road_length_m": road, "alpha": ALL, **failure_row(sub)})
     return pd.DataFrame(rows)
 
 
 def answer_distribution(protocol: Protocol, trials: pd.DataFrame) -> pd.DataFrame:
-    """Per question, road length (or "all") and alpha: how many trials got each answer option."""
+    """Per question, road length (or "all") and robot condition (fixed alphas, then adaptive ones): how
+    many trials got each answer option."""
     rows = []
+    cond = robot_condition(trials)
     for qcol, q in questions(protocol):
         col = f"{qcol}_value"
         values = trials[col] if col in trials.columns else pd.Series(np.nan, index=trials.index)
         for road, sub in road_subsets(protocol, trials):
-            for a in alpha_levels(protocol, trials):
-                v = values.loc[sub.index[sub["alpha"] == a]]
+            for a in condition_levels(protocol, trials):
+                v = values.loc[sub.index[cond.loc[sub.index] == a]]
                 answered = v.dropna()
                 row = {"question": qcol, "road_length_m": road, "alpha": a, "n_trials": len(v),
                        "n_answered": len(answered),

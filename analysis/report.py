@@ -24,17 +24,22 @@ from analysis.exclusions import AnalysedStudy
 from analysis.measures import (
     AGENTS,
     ALL,
+    adaptive_levels,
     agent_trace,
     alpha_levels,
     answer_distribution,
     by_alpha,
+    condition_label,
+    condition_levels,
     cross_check,
     failure_rate,
     goal_lanes,
+    is_adaptive,
     questions,
+    robot_condition,
     trial_ticks,
 )
-from analysis.results import PAPER_COMPARISON, alpha_key, compute_stats, ttest_key
+from analysis.results import PAPER_COMPARISON, adaptive_key, alpha_key, compute_stats, ttest_key
 from server.provenance import provenance
 from study_protocol.schema import Protocol, Question
 
@@ -73,14 +78,15 @@ SIMULATED_ONLY = ("No trial analysed: all {n} trials left after the earlier excl
 
 
 def default_trajectories(study: AnalysedStudy, protocol: Protocol) -> list[tuple[str, int]]:
-    """One trial per selfishness factor, with ticks: the first (by participant, index) in which both agents
-    succeeded, else the first that completed, else the first."""
+    """One trial per robot condition (selfishness factor, then adaptive robot), with ticks: the first (by
+    participant, index) in which both agents succeeded, else the first that completed, else the first."""
     if not len(study.ticks):
         return []
     with_ticks = set(map(tuple, study.ticks[["participant_id", "trial_index"]].drop_duplicates().to_numpy()))
     chosen = []
-    for a in alpha_levels(protocol, study.trials):
-        rows = study.trials[study.trials["alpha"] == a]
+    cond = robot_condition(study.trials)
+    for a in condition_levels(protocol, study.trials):
+        rows = study.trials[cond == a]
         rows = rows[[(p, i) in with_ticks for p, i in zip(rows["participant_id"], rows["trial_index"], strict=True)]]
         if not len(rows):
             continue
@@ -94,9 +100,9 @@ def default_trajectories(study: AnalysedStudy, protocol: Protocol) -> list[tuple
 def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[float, float] = PAPER_COMPARISON,
                  trajectories: list[tuple[str, int]] | None = None, level: float = SIGNIFICANCE_LEVEL,
                  protocol_source: str = "") -> ReportContent:
+    # every table holds the adaptive conditions as levels after the fixed alphas; compute_stats runs the
+    # tests over alpha on the fixed-alpha trials only and compares each adaptive level against them
     trials = study.trials
-    adaptive = _adaptive_mask(trials)
-    all_trials, trials = trials, trials[~adaptive]  # the per-alpha tables: fixed alphas; levels: all
     chosen = default_trajectories(study, protocol) if trajectories is None else list(trajectories)
     content = ReportContent(
         by_alpha=by_alpha(protocol, trials), failure_rate=failure_rate(protocol, trials),
@@ -105,7 +111,7 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
         protocol_source=protocol_source,
     )
     if "estimate_mean" in study.ticks.columns and study.ticks["estimate_mean"].notna().any():
-        content.by_level = estimate.by_level(protocol, all_trials)
+        content.by_level = estimate.by_level(protocol, trials)
         if "human_alpha" in study.participants.columns:
             vs = estimate.versus_truth(study.participants, study.ticks)
             content.versus_truth = vs if len(vs) else None
@@ -127,14 +133,6 @@ def _estimate_paths(study: AnalysedStudy) -> list[tuple[str, pd.DataFrame]]:
     return out
 
 
-def _adaptive_mask(trials: pd.DataFrame) -> pd.Series:
-    """Trials of adaptive conditions (their robot's alpha followed the estimate)."""
-    if "adaptive_rule" not in trials.columns:
-        return pd.Series(False, index=trials.index)
-    rule = trials["adaptive_rule"]
-    return rule.notna() & (rule.astype(str) != "")
-
-
 def _levels_html(content: ReportContent) -> str:
     """The section of the robot's estimate: measures per alpha level (adaptive ones beside the fixed
     alphas) and, for simulated participants of known alpha_H, the estimate against the truth."""
@@ -150,8 +148,8 @@ def _levels_html(content: ReportContent) -> str:
     parts.append(_table(["α level", "trials", "human reward", "robot reward", "human merge time",
                          "robot merge time", "collisions"], rows, cls="by-level"))
     parts.append('<p class="note">Every analysed trial per alpha level: the fixed alphas, then the adaptive '
-                 "robots, whose alpha followed the estimate by their rule (adaptive trials are left out of the "
-                 "per-alpha tables above). Mean ± SE over trials.</p>")
+                 "robots, whose alpha followed the estimate by their rule (as in the tables per selfishness "
+                 "factor). Mean ± SE over trials.</p>")
     if content.versus_truth is not None:
         rows = [[f"{r['human_alpha']:g}", str(r["n_drives"]), f"{r['estimate_mean']:.2f}",
                  "–" if r["estimate_sd"] is None or pd.isna(r["estimate_sd"]) else f"{r['estimate_sd']:.2f}",
@@ -177,6 +175,8 @@ def _meta(study: AnalysedStudy, protocol: Protocol, content: ReportContent) -> d
         "include_simulated": study.include_simulated,
         "require_driving_licence": study.require_driving_licence,
         "alphas": [float(a) for a in alpha_levels(protocol, study.trials)],
+        **({"adaptive_levels": adaptive, "n_adaptive_trials": int(is_adaptive(study.trials).sum())}
+           if (adaptive := adaptive_levels(protocol, study.trials)) else {}),
         "comparison_alphas": list(content.compare),
         "significance_level": content.level,
         "merge_times": "of the agent's successful, analysed trials (server.sim.measures)",
@@ -291,8 +291,10 @@ def _make_figures(study: AnalysedStudy, protocol: Protocol, content: ReportConte
             content.warnings.append(f"Trajectory of participant {pid}, trial {idx}: start lanes not exported.")
             continue
         traces = {a: agent_trace(tk, a, goals[a], float(tr["road_length_m"])) for a in AGENTS}
-        t = (f"Participant {pid}, trial {idx}: α = {float(tr['alpha']):g}, {float(tr['road_length_m']):g} m road, "
-             f"outcome {tr['outcome']}")
+        cond = robot_condition(row).iloc[0]
+        robot = (f"{cond} (α {float(tr['alpha']):g} at the start)" if isinstance(cond, str)
+                 else f"α = {float(tr['alpha']):g}")
+        t = f"Participant {pid}, trial {idx}: {robot}, {float(tr['road_length_m']):g} m road, outcome {tr['outcome']}"
         fig = fg.trajectory_figure(traces, protocol.road.lane_width_m, protocol.road.lanes, t)
         out["trajectories"].append(fg.save(fig, fig_dir, f"trajectory_{_safe_name(pid)}_{idx}", t))
     return out
@@ -374,7 +376,7 @@ def _by_alpha_table(block: pd.DataFrame) -> str:
     rows = []
     for r in block.itertuples(index=False):
         r = r._asdict()
-        rows.append([f"{r['alpha']:g}", str(r["n_trials"]), str(r["n_participants"]),
+        rows.append([condition_label(r["alpha"]), str(r["n_trials"]), str(r["n_participants"]),
                      _mse(r["human_reward_mean"], r["human_reward_se"]), _mse(r["robot_reward_mean"],
                                                                               r["robot_reward_se"]),
                      *[f"{_mse(r[f'{a}_merge_time_mean_s'], r[f'{a}_merge_time_se_s'])} "
@@ -388,7 +390,7 @@ def _failure_table(block: pd.DataFrame) -> str:
     rows = []
     for r in block.itertuples(index=False):
         r = r._asdict()
-        a = "all" if r["alpha"] == ALL else f"{float(r['alpha']):g}"
+        a = "all" if r["alpha"] == ALL else condition_label(r["alpha"])
         cells = [f"{tx.pct(r[f'{k}_rate'])} ({r[k]})" if r["n_trials"] else tx.MISSING
                  for k in ("human_failed", "robot_failed", "both_failed", "collision")]
         causes = " / ".join(str(r.get(f"collision_{w}", 0)) for w in ("robot", "human", "both"))
@@ -403,7 +405,7 @@ def _answers_table(block: pd.DataFrame, q: Question) -> str:
         r = r._asdict()
         n = r["n_answered"]
         cells = [f"{r[f'n_{o.value}']} ({tx.pct(r[f'n_{o.value}'] / n)})" if n else tx.MISSING for o in q.options]
-        rows.append([f"{r['alpha']:g}", str(n), str(r["n_participants"]), *cells])
+        rows.append([condition_label(r["alpha"]), str(n), str(r["n_participants"]), *cells])
     return _table(header, rows, cls="answers")
 
 
@@ -468,6 +470,31 @@ def _results_text(stats_block: dict, protocol: Protocol, content: ReportContent)
     for col, q in questions(protocol):
         paras.append(tx.kruskal_sentence(stats_block[f"{col}_kruskal_alpha"], f"{col.upper()} (“{q.text}”)",
                                          level))
+    paras.extend(_adaptive_text(stats_block, protocol, content))
+    return paras
+
+
+def _adaptive_text(stats_block: dict, protocol: Protocol, content: ReportContent) -> list[str]:
+    """With adaptive conditions: which tests leave them out, and each one against the fixed alphas."""
+    levels = content.stats.get("adaptive_levels", [])
+    if not levels:
+        return []
+    paras = [f"The tests above are over α as a number, so they use the fixed-α trials only; the adaptive "
+             f"condition{'s' if len(levels) > 1 else ''} {', '.join(levels)} (whose robot's α followed its "
+             "estimate of the participant's selfishness) are left out of them. Each adaptive condition is "
+             "compared below against all fixed-α trials together: Welch's t-test of merge time and reward, the "
+             "Mann-Whitney U test of the answers."]
+    for lv in levels:
+        for agent in AGENTS:
+            for kind, what in (("merge", "merge time"), ("reward", "trial reward")):
+                key = adaptive_key(f"{agent}_{kind}_welch", lv)
+                if key in stats_block:
+                    paras.append(tx.versus_fixed_sentence(stats_block[key], lv,
+                                                          f"{tx.AGENT_WORDS[agent]} {what}", content.level))
+        for col, _ in questions(protocol):
+            key = adaptive_key(f"{col}_mannwhitney", lv)
+            if key in stats_block:
+                paras.append(tx.mannwhitney_sentence(stats_block[key], lv, col.upper(), content.level))
     return paras
 
 

@@ -8,6 +8,12 @@ Keys (for the pooled data; the same keys again under `by_road_length[<metres>]`)
 - `{agent}_reward_anova_alpha`: the same for the trial reward (all analysed trials).
 - `{agent}_merge_mixedlm_alpha`: merge time ~ alpha with a random intercept per participant.
 - `{question}_kruskal_alpha`: the answers (option values) across the factors.
+These tests are over alpha as a number, so they use the fixed-alpha trials only. With adaptive
+conditions in the data, each adaptive level is compared against all fixed-alpha trials together:
+- `{agent}_merge_welch_{level}_vs_fixed`, `{agent}_reward_welch_{level}_vs_fixed`: Welch's t-test
+  (mean1 is the adaptive level's, mean2 the fixed alphas');
+- `{question}_mannwhitney_{level}_vs_fixed`: the Mann-Whitney U test of the answers.
+`adaptive_levels` lists the levels compared (absent without adaptive trials, as in the paper).
 Merge times are those of the agent's successful, analysed trials.
 """
 
@@ -16,7 +22,16 @@ from __future__ import annotations
 import pandas as pd
 
 from analysis import stats as st
-from analysis.measures import AGENTS, alpha_levels, merge_times, questions, road_subsets
+from analysis.measures import (
+    AGENTS,
+    adaptive_levels,
+    alpha_levels,
+    fixed_trials,
+    merge_times,
+    questions,
+    road_subsets,
+    robot_condition,
+)
 from study_protocol.schema import Protocol
 
 PAPER_COMPARISON = (0.6, 1.0)  # the paper's t-test: the human's merge time at .6R vs 1R
@@ -69,11 +84,57 @@ def subset_stats(protocol: Protocol, trials: pd.DataFrame, levels: list[float],
     return out
 
 
+def adaptive_key(kind: str, level: str) -> str:
+    """The stats key of an adaptive level's comparison against the fixed alphas, e.g.
+    `human_merge_welch_adaptive-match_vs_fixed` (kind `human_merge_welch`)."""
+    return f"{kind}_{level}_vs_fixed"
+
+
+def adaptive_stats(protocol: Protocol, trials: pd.DataFrame, levels: list[str]) -> dict:
+    """Each adaptive level against all fixed-alpha trials: Welch's t-test of each agent's merge time and
+    reward, the Mann-Whitney U test of each question's answers."""
+    out: dict = {}
+    cond = robot_condition(trials)
+    fixed = trials[~cond.map(lambda c: isinstance(c, str))]
+    for level in levels:
+        own = trials[cond == level]
+        for agent in AGENTS:
+            a, b = merge_times(own, agent), merge_times(fixed, agent)
+            res = st.ttest(a["merge_time_s"].tolist(), b["merge_time_s"].tolist(), equal_var=False)
+            res.update(level=level, n_participants1=int(a["participant_id"].nunique()),
+                       n_participants2=int(b["participant_id"].nunique()))
+            out[adaptive_key(f"{agent}_merge_welch", level)] = res
+            col = f"{agent}_reward"
+            res = st.ttest(own[col].tolist(), fixed[col].tolist(), equal_var=False)
+            res.update(level=level, n_participants1=int(own["participant_id"].nunique()),
+                       n_participants2=int(fixed["participant_id"].nunique()))
+            out[adaptive_key(f"{agent}_reward_welch", level)] = res
+        for qcol, _ in questions(protocol):
+            col = f"{qcol}_value"
+            if col in trials.columns:
+                res = st.mannwhitney(own[col].tolist(), fixed[col].tolist())
+            else:
+                res = st._not_computed("no answers exported", st.MANNWHITNEY_KEYS, test="Mann-Whitney")
+            res["level"] = level
+            out[adaptive_key(f"{qcol}_mannwhitney", level)] = res
+    return out
+
+
 def compute_stats(protocol: Protocol, trials: pd.DataFrame, *,
                   compare: tuple[float, float] = PAPER_COMPARISON) -> dict:
-    """All tests on the analysed trials, pooled and per road length."""
-    levels = alpha_levels(protocol, trials)
-    subsets = road_subsets(protocol, trials)
+    """All tests on the analysed trials, pooled and per road length: the tests over alpha on the
+    fixed-alpha trials, and with adaptive trials each adaptive level against the fixed alphas."""
+    fixed = fixed_trials(trials)
+    levels = alpha_levels(protocol, fixed)
+    subsets = road_subsets(protocol, fixed)
     result = subset_stats(protocol, subsets[0][1], levels, compare)
     result["by_road_length"] = {road: subset_stats(protocol, sub, levels, compare) for road, sub in subsets[1:]}
+    adaptive = adaptive_levels(protocol, trials)
+    if adaptive:
+        result["adaptive_levels"] = adaptive
+        for road, sub in road_subsets(protocol, trials):
+            if road != subsets[0][0] and road not in result["by_road_length"]:
+                continue  # a road length of adaptive trials only: no block of tests to join
+            target = result if road == subsets[0][0] else result["by_road_length"][road]
+            target.update(adaptive_stats(protocol, sub, adaptive))
     return result

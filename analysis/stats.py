@@ -5,7 +5,9 @@ Every function returns a plain dict that goes into stats.json as it is: `status`
 - Student's unpaired t-test (the paper's), with Welch's test as a check, Cohen's d and Hedges' g;
 - one-way ANOVA with F(df1, df2), p, eta squared and omega squared; Welch's ANOVA as a check;
 - a linear mixed model `y ~ alpha` with a random intercept per participant (REML);
-- the Kruskal-Wallis test of the ordinal answers across the selfishness factors.
+- the Kruskal-Wallis test of the ordinal answers across the selfishness factors;
+- the Mann-Whitney U test of the ordinal answers of one group against another (an adaptive condition
+  against the fixed alphas).
 """
 
 from __future__ import annotations
@@ -191,3 +193,19 @@ def kruskal(groups: Mapping[str, Sequence[float]]) -> dict:
     res = stats.kruskal(*used.values())
     return {"status": OK, "reason": "", **base, "H": _num(res.statistic), "df": len(used) - 1,
             "p": _num(res.pvalue)}
+
+
+MANNWHITNEY_KEYS = ("U", "p", "median1", "median2")
+
+
+def mannwhitney(a, b) -> dict:
+    """Two-sided Mann-Whitney U test of ordinal answers, group a against group b (ties corrected)."""
+    a, b = _clean(a), _clean(b)
+    base = {"test": "Mann-Whitney", "n1": len(a), "n2": len(b)}
+    if not len(a) or not len(b):
+        return _not_computed(f"needs answers in both groups (got {len(a)} and {len(b)})", MANNWHITNEY_KEYS, **base)
+    if len(np.unique(np.concatenate([a, b]))) == 1:
+        return _not_computed("all answers are equal", MANNWHITNEY_KEYS, **base)
+    res = stats.mannwhitneyu(a, b, alternative="two-sided")
+    return {"status": OK, "reason": "", **base, "U": _num(res.statistic), "p": _num(res.pvalue),
+            "median1": float(np.median(a)), "median2": float(np.median(b))}

@@ -40,7 +40,8 @@ def p_text(p) -> str:
 
 
 def alpha_text(a) -> str:
-    return f"α = {float(a):g}"
+    """A robot condition in a sentence: "α = 0.6", or an adaptive condition by its label."""
+    return f"the {a} robot" if isinstance(a, str) else f"α = {float(a):g}"
 
 
 def road_text(road: str) -> str:
@@ -126,3 +127,28 @@ def kruskal_sentence(res: dict, question: str, level: float) -> str:
     return (f"The answers to {question} {verb} across the selfishness factors (at the {level:g} level; "
             f"Kruskal-Wallis H({res['df']}) = {num(res['H'])}, "
             f"{p_text(res['p'])}, {res['N']} answers).")
+
+
+def versus_fixed_sentence(res: dict, level: str, what: str, level_sig: float) -> str:
+    """Welch's t-test of `what` (e.g. "the human's merge time") of an adaptive condition against all
+    fixed-alpha trials (analysis.results.adaptive_stats)."""
+    if res["status"] != "ok":
+        return f"Welch's t-test of {what} with the {level} robot against the fixed α was not computed: " \
+               f"{res['reason']}."
+    m1, m2 = res["mean1"], res["mean2"]
+    rel = "lower than" if m1 < m2 else ("higher than" if m1 > m2 else "the same as")
+    return (f"{what[0].upper()}{what[1:]} with the {level} robot (M = {num(m1)}, SD = {num(res['sd1'])}, "
+            f"{trials_text(res['n1'], res['n_participants1'])}) was {rel} with the fixed α together "
+            f"(M = {num(m2)}, SD = {num(res['sd2'])}, {trials_text(res['n2'], res['n_participants2'])}); "
+            f"Welch's t-test: t({df_text(res['df'])}) = {num(res['t'])}, {p_text(res['p'])}, "
+            f"{significance(res['p'], level_sig)}.")
+
+
+def mannwhitney_sentence(res: dict, level: str, question: str, level_sig: float) -> str:
+    """The Mann-Whitney U test of a question's answers with an adaptive condition against the fixed alphas."""
+    if res["status"] != "ok":
+        return f"The Mann-Whitney test of the answers to {question} with the {level} robot against the fixed α " \
+               f"was not computed: {res['reason']}."
+    return (f"The answers to {question} with the {level} robot (median {num(res['median1'])}, {res['n1']} answers) "
+            f"against the fixed α (median {num(res['median2'])}, {res['n2']} answers): Mann-Whitney "
+            f"U = {num(res['U'])}, {p_text(res['p'])}, {significance(res['p'], level_sig)}.")
