@@ -54,6 +54,21 @@ def _tick(level) -> str:
     return str(level).replace("adaptive-", "adaptive\n") if isinstance(level, str) else f"{float(level):g}"
 
 
+def _has_adaptive(levels: pd.Series) -> bool:
+    return any(isinstance(a, str) and a != ALL for a in levels)
+
+
+def _axis(levels: pd.Series, what: str) -> str:
+    """The x label of a per-condition bar chart."""
+    return f"selfishness factor α, then the adaptive robots ({what})" if _has_adaptive(levels) \
+        else f"selfishness factor α ({what})"
+
+
+def _below(levels: pd.Series) -> float:
+    """Where the legend goes under the axis: lower when adaptive ticks take three lines."""
+    return -0.32 if _has_adaptive(levels) else -0.22
+
+
 def measure_by_alpha(table: pd.DataFrame, measure: str, ylabel: str, title: str) -> Figure:
     """Mean per alpha for both agents, with a band of one standard error (rows of one road block).
 
@@ -124,11 +139,11 @@ def failure_rate_figure(table: pd.DataFrame, title: str) -> Figure:
         vals = pd.to_numeric(rows[col], errors="coerce").fillna(0).to_numpy(dtype=float)
         ax.bar(x + (i - (len(kinds) - 1) / 2) * width, vals, width, label=label, color=colour)
     ax.set_xticks(x, [f"{_tick(a)}\n(n={int(n)})" for a, n in zip(rows["alpha"], rows["n_trials"], strict=True)])
-    ax.set_xlabel("selfishness factor α (analysed trials)")
+    ax.set_xlabel(_axis(rows["alpha"], "analysed trials"))
     ax.set_ylabel("fraction of trials")
     ax.set_ylim(0, 1)
     ax.set_title(title, fontsize=10)
-    ax.legend(frameon=False, fontsize=8, ncols=4, loc="upper center", bbox_to_anchor=(0.5, -0.22))
+    ax.legend(frameon=False, fontsize=8, ncols=4, loc="upper center", bbox_to_anchor=(0.5, _below(rows["alpha"])))
     ax.grid(axis="y", alpha=0.3)
     return fig
 
@@ -150,10 +165,11 @@ def answers_figure(dist: pd.DataFrame, q: Question, title: str) -> Figure:
             ax.text(xi, 0.5, "no\nanswers", ha="center", va="center", fontsize=7, color="#777777")
     ax.set_xticks(x, [f"{_tick(a)}\n(n={int(n)})" for a, n in zip(dist["alpha"], answered, strict=True)])
     ax.set_ylim(0, 1)
-    ax.set_xlabel("selfishness factor α (answered trials)")
+    ax.set_xlabel(_axis(dist["alpha"], "answered trials"))
     ax.set_ylabel("share of answers")
     ax.set_title(title, fontsize=10)
-    ax.legend(frameon=False, fontsize=8, ncols=len(q.options), loc="upper center", bbox_to_anchor=(0.5, -0.22))
+    ax.legend(frameon=False, fontsize=8, ncols=len(q.options), loc="upper center",
+              bbox_to_anchor=(0.5, _below(dist["alpha"])))
     return fig
 
 
