@@ -92,8 +92,11 @@ def measure_by_alpha(table: pd.DataFrame, measure: str, ylabel: str, title: str)
             ase = pd.to_numeric(adaptive[se_col], errors="coerce").to_numpy(dtype=float)
             has = ~np.isnan(am)
             any_data = any_data or bool(has.any())
+            # named in the legend only when the agent has no line of fixed alphas to name it
+            fixed_has = pd.to_numeric(table[mean_col], errors="coerce").notna().any()
             ax.errorbar(adaptive_x[has], am[has], yerr=np.nan_to_num(ase[has]), fmt="s",
-                        color=AGENT_COLOURS[agent], markersize=5, elinewidth=0.8, capsize=2)
+                        color=AGENT_COLOURS[agent], markersize=5, elinewidth=0.8, capsize=2,
+                        label=None if fixed_has else AGENT_NAMES[agent])
         a = fixed_x
         m = pd.to_numeric(table[mean_col], errors="coerce").to_numpy(dtype=float)
         se = pd.to_numeric(table[se_col], errors="coerce").to_numpy(dtype=float)

@@ -54,6 +54,11 @@ def report(tmp_path_factory):
     return tmp / "report", trials
 
 
+@pytest.fixture(scope="module")
+def export_dir(report) -> Path:
+    return report[0].parent / "export"
+
+
 def _true(col: pd.Series) -> pd.Series:
     return col.astype(str).str.lower().isin(["true", "1"])
 
@@ -155,3 +160,34 @@ def test_the_report_and_its_figures_show_the_adaptive_levels(report):
     svg = (out / "figures" / "failure_rate.svg").read_text()
     for level in ADAPTIVE:
         assert f"(n={(trials['level'] == level).sum()})" in svg
+    # one trajectory per robot condition; an adaptive one says its robot's alpha only started there
+    assert len(list((out / "figures").glob("trajectory_*.png"))) == len(FIXED) + len(ADAPTIVE)
+    for level in ADAPTIVE:
+        assert f"{level} (α 0.5 at the start)" in html
+
+
+def test_a_study_of_adaptive_robots_only_gets_its_tables_and_says_why_the_tests_over_alpha_are_not_computed(
+        export_dir, tmp_path):
+    """No fixed-alpha trial at all: the adaptive levels are still tabled, the tests over alpha and the
+    comparisons against the fixed alphas say they were not computed, and nothing raises."""
+    trials = pd.read_csv(export_dir / "trials.csv", dtype=str, keep_default_na=False)
+    only = tmp_path / "export"
+    only.mkdir()
+    for f in export_dir.iterdir():
+        if f.is_file():
+            (only / f.name).write_bytes(f.read_bytes())
+    trials[trials["adaptive_rule"] != ""].to_csv(only / "trials.csv", index=False)
+    protocol = export_protocol(only)[0]
+    write_report(apply_exclusions(load_export(only), protocol, include_simulated=True), protocol, tmp_path / "r")
+    by_alpha = pd.read_csv(tmp_path / "r" / "tables" / "by_alpha.csv", dtype={"road_length_m": str})
+    block = by_alpha[by_alpha["road_length_m"] == "all"]
+    assert list(block["alpha"]) == ["0.6", "1.0", *ADAPTIVE]
+    assert list(block["n_trials"]) == [0, 0, *((trials["adaptive_rule"] == r).sum() for r in ("complement", "match"))]
+    st = json.loads((tmp_path / "r" / "stats.json").read_text())
+    assert st["human_merge_ttest_0.6_vs_1.0"]["status"] == "not computed"
+    assert st["robot_merge_anova_alpha"]["status"] == "not computed"
+    for level in ADAPTIVE:
+        res = st[f"human_reward_welch_{level}_vs_fixed"]
+        assert res["status"] == "not computed" and res["n2"] == 0 and "at least 2" in res["reason"]
+    html = (tmp_path / "r" / "report.html").read_text()
+    assert "use the fixed-α trials only" in html and "was not computed" in html
