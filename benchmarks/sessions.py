@@ -6,8 +6,9 @@ CPU and memory (USS/PSS) per driver, and an arrival burst.
 
 For each N it starts `merge-study serve` on a free loopback port (N idle workers started ahead,
 `--pool-size` to change that), runs N scripted participants through consent -> demographics ->
-instructions -> the practice trial (200 m) over the WebSocket at the same time (one asyncio client
-process on the same cores), changing keys every 2 s, then reads the server's tick timing
+instructions -> the practice trial (400 m) over the WebSocket (one asyncio client process on the same
+cores), arriving 10 per second, sending a keys message every 2 s but holding no key (a passive
+participant: the robot must merge around them, so no drive ends early), and reads the server's tick timing
 (GET /api/ops/timing). Lateness is the worker's actual minus scheduled start of each tick; a tick a
 whole tick (0.2 s) late is missed. Frame latency is the client's receive time minus the frame's
 `sent_at` (same machine, same clock). CPU is the server, its fork server and its workers together
@@ -72,9 +73,9 @@ async def one_session(base: str, ws_base: str, link: str, index: int, stats: dic
                         if last_tick is not None and msg["tick"] > last_tick + 1:
                             stats["gaps"].append(msg["tick"] - last_tick - 1)
                         last_tick = msg["tick"]
-                        if msg["tick"] % 10 == 3:  # a key change every 2 s, as a person would
-                            seq += 1
-                            await ws.send(json.dumps({"type": "keys", "up": seq % 2 == 1, "seq": seq}))
+                        if msg["tick"] % 10 == 3:  # a keys message every 2 s (the path a page's key change
+                            seq += 1  # takes); holding nothing, so the drive is a passive participant's
+                            await ws.send(json.dumps({"type": "keys", "up": False, "seq": seq}))
                     elif msg["type"] == "trial_end":
                         return msg["outcome"]
                     elif msg["type"] == "error" and msg.get("code") == "busy":
@@ -152,14 +153,30 @@ def summarise_memory(mem: dict, n_busy: int) -> dict:
     }
 
 
+def bench_protocol(road_m: float, countdown_s: int):
+    """The paper's protocol with a short countdown whose practice trial (the one each participant
+    drives here) is `road_m` long: a longer road keeps the drives overlapping for longer. The
+    protocol's own road lengths are (100 m, road_m), so that it stays a valid protocol."""
+    from study_protocol.schema import Protocol
+
+    p = quick_protocol(countdown_s=countdown_s, practice_road_m=road_m)
+    if road_m not in p.conditions.road_lengths_m:
+        p = p.model_copy(update={"conditions": p.conditions.model_copy(update={"road_lengths_m": [100.0, road_m]})})
+    return Protocol.model_validate(p.model_dump())
+
+
 def _env(start_method: str) -> None:
     os.environ["MERGE_STUDY_WORKER_START"] = start_method
 
 
-def run(n: int, world: str, pool_size: int | None, start_method: str) -> dict:
+def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_rate: float = 10.0,
+        road_m: float = 400.0) -> dict:
+    """N participants arriving at `arrival_rate` per second, each driving one trial of `road_m`; the
+    headline lateness is the steady window while all N drive at once (from the last arrival's first
+    frame to the first drive's end), the `run_*` figures cover the whole run, arrivals included."""
     _env(start_method)
     with tempfile.TemporaryDirectory() as tmp:
-        protocol = quick_protocol(countdown_s=1, practice_road_m=200.0)
+        protocol = bench_protocol(road_m, 1)
         pool = n if pool_size is None else pool_size
         with live_server(Path(tmp), protocol=protocol, pool_size=pool, world=world, timeout_s=180) as srv:
             server = psutil.Process(srv.process.pid)
@@ -176,42 +193,71 @@ def run(n: int, world: str, pool_size: int | None, start_method: str) -> dict:
             t0 = time.monotonic()
             stats = {"latency": [], "gaps": [], "first_frame_s": [], "driving": set(), "busy": 0}
             mem_mid: dict = {}
+            window: dict = {}
 
             async def main():
-                tasks = [asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, stats))
-                         for i in range(n)]
-                sampled = False
-                while not all(t.done() for t in tasks):
-                    await asyncio.sleep(0.5)
-                    if not sampled and len(stats["driving"]) >= n and time.monotonic() - t0 > 6:
-                        mem_mid.update(await asyncio.to_thread(lambda: memory(server)))
-                        sampled = True
-                return [t.result() for t in tasks]
+                tasks = []
+                for i in range(n):
+                    tasks.append(asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, stats)))
+                    await asyncio.sleep(1.0 / arrival_rate)
+                while len(stats["driving"]) < n and not any(t.done() for t in tasks):
+                    await asyncio.sleep(0.1)
+                if not any(t.done() for t in tasks):  # all N drive at once: the steady window
+                    run_so_far = (await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing?reset=true")).json()
+                    window.update(t0=time.monotonic(), cpu0=cpu_seconds(server), lat0=len(stats["latency"]),
+                                  run_so_far=run_so_far)
+                    await asyncio.sleep(2.0)
+                    mem_mid.update(await asyncio.to_thread(lambda: memory(server)))
+                    while not any(t.done() for t in tasks):
+                        await asyncio.sleep(0.1)
+                    window.update(t1=time.monotonic(), cpu1=cpu_seconds(server), lat1=len(stats["latency"]),
+                                  timing=(await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing")).json())
+                return await asyncio.gather(*tasks)
 
             outcomes = asyncio.run(main())
             wall = time.monotonic() - t0
             cpu1 = cpu_seconds(server)
-            timing = httpx.get(srv.base + "/api/ops/timing").json()
+            rest = httpx.get(srv.base + "/api/ops/timing").json()  # since the window's start
             health = httpx.get(srv.base + "/healthz").json()
     lat = np.array(stats["latency"]) if stats["latency"] else np.array([np.nan])
     mem = summarise_memory(mem_mid, n) if mem_mid else {}
-    return {
+    out = {
         "sessions": n, "world": world, "start_method": start_method, "pool_size": pool,
+        "arrival_rate_per_s": arrival_rate, "road_m": road_m,
         "outcomes": {o: outcomes.count(o) for o in set(outcomes)},
-        "ticks": timing["ticks"], "lateness_p50_ms": timing.get("p50_ms"), "lateness_p99_ms": timing.get("p99_ms"),
-        "lateness_max_ms": timing.get("max_ms"), "missed_ticks": timing["missed"], "frame_gaps": sum(stats["gaps"]),
-        "frame_latency_p50_ms": float(np.percentile(lat, 50)), "frame_latency_p99_ms": float(np.percentile(lat, 99)),
-        "cpu_percent": 100.0 * (cpu1 - cpu0) / wall, "wall_s": wall,
-        "workers_spawned": health.get("workers_spawned"), **late_by_phase(stats, t0),
+        "frame_gaps": sum(stats["gaps"]), "wall_s": wall, "workers_spawned": health.get("workers_spawned"),
+        "run_cpu_percent": 100.0 * (cpu1 - cpu0) / wall,
+        "run_frame_latency_p50_ms": float(np.percentile(lat, 50)),
+        "run_frame_latency_p99_ms": float(np.percentile(lat, 99)),
         "idle": idle_mem, **{f"mem_{k}": v for k, v in mem.items()},
     }
+    if window.get("timing"):
+        t = window["timing"]
+        wl = np.array(stats["latency"][window["lat0"]:window["lat1"]]) if window["lat1"] > window["lat0"] \
+            else np.array([np.nan])
+        before = window["run_so_far"]
+        out.update({
+            "steady_s": window["t1"] - window["t0"], "ticks": t["ticks"], "lateness_p50_ms": t.get("p50_ms"),
+            "lateness_p99_ms": t.get("p99_ms"), "lateness_max_ms": t.get("max_ms"), "missed_ticks": t["missed"],
+            "frame_latency_p50_ms": float(np.percentile(wl, 50)), "frame_latency_p99_ms": float(np.percentile(wl, 99)),
+            "cpu_percent": 100.0 * (window["cpu1"] - window["cpu0"]) / (window["t1"] - window["t0"]),
+            # the arrivals (before the window) and the ends (after it), for the whole run's figures
+            "arrivals_ticks": before["ticks"], "arrivals_lateness_p99_ms": before.get("p99_ms"),
+            "arrivals_lateness_max_ms": before.get("max_ms"), "arrivals_missed_ticks": before["missed"],
+            "after_window_missed_ticks": rest["missed"] - t["missed"],
+        })
+    else:
+        out.update({"steady_s": 0.0, "ticks": rest["ticks"], "lateness_p50_ms": rest.get("p50_ms"),
+                    "lateness_p99_ms": rest.get("p99_ms"), "lateness_max_ms": rest.get("max_ms"),
+                    "missed_ticks": rest["missed"], "note": "no moment with all N driving at once"})
+    return out
 
 
 def run_burst(running: int, joining: int, within_s: float, world: str, start_method: str,
-              pool_size: int = 2) -> dict:
+              pool_size: int = 2, road_m: float = 400.0) -> dict:
     _env(start_method)
     with tempfile.TemporaryDirectory() as tmp:
-        protocol = quick_protocol(countdown_s=3, practice_road_m=200.0)
+        protocol = bench_protocol(road_m, 3)
         with live_server(Path(tmp), protocol=protocol, pool_size=pool_size, world=world, timeout_s=180) as srv:
             server = psutil.Process(srv.process.pid)
             time.sleep(3.0)
@@ -267,6 +313,8 @@ def main() -> None:
     ap.add_argument("--world", default="sumo", choices=["sumo", "kinematic"])
     ap.add_argument("--pool-size", type=int, default=None, help="idle workers started ahead (default: N)")
     ap.add_argument("--start-method", default="forkserver", choices=["forkserver", "spawn"])
+    ap.add_argument("--arrival-rate", type=float, default=10.0, help="sweep arrivals per second (default 10)")
+    ap.add_argument("--road", type=float, default=400.0, help="the sweep's drive length [m] (default 400)")
     ap.add_argument("--burst", type=float, nargs=3, metavar=("RUNNING", "JOINING", "WITHIN_S"))
     ap.add_argument("--json", type=Path, help="write every row as JSON here too")
     args = ap.parse_args()
@@ -278,17 +326,18 @@ def main() -> None:
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     rows, bursts = [], []
     for n in args.sessions:
-        rows.append(run(n, args.world, args.pool_size, args.start_method))
+        rows.append(run(n, args.world, args.pool_size, args.start_method, args.arrival_rate, args.road))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     if rows:
-        cols = ["sessions", "ticks", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "missed_ticks",
-                "frame_gaps", "frame_latency_p50_ms", "frame_latency_p99_ms", "cpu_percent",
+        cols = ["sessions", "steady_s", "ticks", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms",
+                "missed_ticks", "frame_gaps", "frame_latency_p50_ms", "frame_latency_p99_ms", "cpu_percent",
+                "arrivals_lateness_p99_ms", "arrivals_missed_ticks",
                 "mem_busy_worker_uss_mb", "mem_busy_worker_pss_mb", "mem_uss_total_mb", "mem_pss_total_mb",
                 "mem_rss_total_mb", "mem_processes"]
         print("| " + " | ".join(cols) + " |")
         print("|" + "---|" * len(cols))
         for r in rows:
-            print("| " + " | ".join(_fmt(r.get(c)) for c in cols) + " |")
+            print("| " + " | ".join(_fmt(r.get(c, "-")) for c in cols) + " |")
         if len(rows) > 1:
             ns = np.array([r["sessions"] for r in rows], dtype=float)
             uss = np.array([r.get("mem_uss_total_mb", np.nan) for r in rows])
@@ -299,7 +348,8 @@ def main() -> None:
         print(f"largest N holding p99 <= 20 ms and no missed tick: {max(holding) if holding else 'none'}")
     if args.burst:
         running, joining, within = args.burst
-        bursts.append(run_burst(int(running), int(joining), within, args.world, args.start_method))
+        bursts.append(run_burst(int(running), int(joining), within, args.world, args.start_method,
+                                road_m=args.road))
         b = bursts[-1]
         print("\nburst: " + ", ".join(f"{k} {_fmt(v)}" for k, v in b.items()))
     if args.json:

@@ -20,6 +20,9 @@ class RunTrial:
     spec: TrialSpec
     planner_mode: str
     world: str = "sumo"
+    # where in each tick this drive's ticks fall [s, 0 <= phase < dt] on the machine's monotonic clock:
+    # the node spreads its drives over the tick so that their planner calls do not all start at once
+    phase_s: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,8 @@ CLOSE_REPLACED = 4000
 CLOSE_INTERNAL = 1011
 CLOSE_WITHDRAWN = 4411  # the participant withdrew (or the experimenter deleted their data) during the drive
 STOP_WAIT_S = 15.0  # how long `stop` waits for the worker to store the stopped trial
+# the tick is split into this many phases; each drive of the node takes the least used one
+PHASE_SLOTS = 20
 LIVE_ELSEWHERE = "live_elsewhere"  # FlowError code: the trial runs on another live node
 
 
@@ -64,6 +66,7 @@ class LiveTrial:
     ended: asyncio.Event = field(default_factory=asyncio.Event)
     stop_close: tuple[int, str] | None = None  # the close code and reason of a stop (withdrawal)
     remote_watchers: dict = field(default_factory=dict)  # node id -> monotonic time its watch lapses
+    phase_slot: int = 0  # which of the node's PHASE_SLOTS this drive's ticks fall in
 
     def hello(self, resumed: bool) -> dict:
         p, s = self.protocol, self.spec
@@ -193,6 +196,15 @@ class SessionManager:
                                                     LiveSession.trial_id == lt.trial_id))
             return p.step
 
+    def _phase_slot(self) -> int:
+        """The phase slot with the fewest live drives (the lowest of equals): drives that start
+        together (a burst of arrivals, a study's first minute) still tick at spread-out instants, so
+        the node's cores get their planner calls one after another instead of all at once."""
+        counts = [0] * PHASE_SLOTS
+        for lt in self.live.values():
+            counts[lt.phase_slot % PHASE_SLOTS] += 1
+        return min(range(PHASE_SLOTS), key=lambda i: (counts[i], i))
+
     # --- the socket's side ------------------------------------------------------------------------
     async def attach(self, token: str, participant_id: int, ws: WebSocket) -> LiveTrial:
         """Start the participant's current trial on a worker, or resume the paused one."""
@@ -218,13 +230,15 @@ class SessionManager:
                 return lt
             pid, public_id, trial_id, spec, protocol = await asyncio.to_thread(self._begin, token)
             worker = await self.pool.acquire()
-            lt = LiveTrial(pid, public_id, trial_id, spec, protocol, worker, ws=ws)
+            lt = LiveTrial(pid, public_id, trial_id, spec, protocol, worker, ws=ws, phase_slot=self._phase_slot())
             self.live[pid] = lt
             loop = asyncio.get_running_loop()
             worker.on_message = lambda msg: loop.call_soon(lt.queue.put_nowait, msg)
             lt.pump_task = asyncio.create_task(self._pump(lt), name=f"pump-{pid}")
             await self._send(lt, lt.hello(resumed=False))
-            worker.send(m.RunTrial(trial_id, protocol_json(protocol), spec, protocol.planner.mode, self.world))
+            phase_s = lt.phase_slot * protocol.dynamics.dt_s / PHASE_SLOTS
+            worker.send(m.RunTrial(trial_id, protocol_json(protocol), spec, protocol.planner.mode, self.world,
+                                   phase_s=phase_s))
             return lt
 
     async def keys(self, lt: LiveTrial, keys: m.Keys) -> None:

@@ -51,6 +51,16 @@ def live_budget_s(protocol) -> float | None:
     return max(min(protocol.planner.budget_s, protocol.dynamics.dt_s - TICK_RESERVE_S), 0.005)
 
 
+def aligned(now: float, dt: float, phase_s: float) -> float:
+    """The first instant at or after `now` that lies `phase_s` into a tick of the machine-wide
+    monotonic clock (CLOCK_MONOTONIC, the same in every process): the tick grid of every drive of a
+    node starts at its phase, so the drives' ticks stay spread over the tick however they began."""
+    if dt <= 0:
+        return now
+    k = -((phase_s - now) // dt)  # ceil((now - phase) / dt)
+    return phase_s + k * dt
+
+
 def robot_signal(model: TaskModel, tick: Tick, robot_goal: int) -> str | None:
     """Side of the robot's blinking indicator: toward its goal lane until it is in it."""
     if tick.robot is None or tick.robot_lane == robot_goal:
@@ -321,7 +331,7 @@ class SessionWorker:
         try:
             self._countdown(cmd.trial_id, protocol.trial.countdown_s)
             dt = model.dt
-            start = time.monotonic()
+            start = aligned(time.monotonic(), dt, cmd.phase_s)
             k = 0
             while not trial.done:
                 k += 1
@@ -330,7 +340,7 @@ class SessionWorker:
                     self.writer.flush_soon()
                     self._wait_resumed()
                     self._countdown(cmd.trial_id, protocol.trial.countdown_s)
-                    start, k = time.monotonic() - dt, 1  # re-base the grid after the pause
+                    start, k = aligned(time.monotonic(), dt, cmd.phase_s) - dt, 1  # re-base the grid
                 late_ms = (time.monotonic() - (start + k * dt)) * 1000.0
                 lateness.append(late_ms)
                 human_action, keys = self.keys.sample() if trial.on_road(HUMAN) else (None, "")
