@@ -45,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.integration.live_server import live_server, quick_protocol  # noqa: E402
 
 MB = 2**20
+TOGGLE_UP = False  # --keys toggle: hold Up every other 2 s (an active participant, whose drives may collide)
 
 
 async def one_session(base: str, ws_base: str, link: str, index: int, stats: dict) -> str:
@@ -75,7 +76,8 @@ async def one_session(base: str, ws_base: str, link: str, index: int, stats: dic
                         last_tick = msg["tick"]
                         if msg["tick"] % 10 == 3:  # a keys message every 2 s (the path a page's key change
                             seq += 1  # takes); holding nothing, so the drive is a passive participant's
-                            await ws.send(json.dumps({"type": "keys", "up": False, "seq": seq}))
+                            await ws.send(json.dumps({"type": "keys", "up": TOGGLE_UP and seq % 2 == 1,
+                                                      "seq": seq}))
                     elif msg["type"] == "trial_end":
                         return msg["outcome"]
                     elif msg["type"] == "error" and msg.get("code") == "busy":
@@ -315,9 +317,13 @@ def main() -> None:
     ap.add_argument("--start-method", default="forkserver", choices=["forkserver", "spawn"])
     ap.add_argument("--arrival-rate", type=float, default=10.0, help="sweep arrivals per second (default 10)")
     ap.add_argument("--road", type=float, default=400.0, help="the sweep's drive length [m] (default 400)")
+    ap.add_argument("--keys", default="none", choices=["none", "toggle"],
+                    help="none: a passive participant (default); toggle: Up held every other 2 s")
     ap.add_argument("--burst", type=float, nargs=3, metavar=("RUNNING", "JOINING", "WITHIN_S"))
     ap.add_argument("--json", type=Path, help="write every row as JSON here too")
     args = ap.parse_args()
+    global TOGGLE_UP
+    TOGGLE_UP = args.keys == "toggle"
     if not args.sessions and not args.burst:
         args.sessions = [5, 10, 20]
     load = os.getloadavg()
