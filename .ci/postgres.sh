@@ -89,7 +89,7 @@ else
     while ! port_free "$PORT"; do PORT=$((PORT + 1)); done
     log "starting on 127.0.0.1:$PORT"
     as_pg "$BIN/pg_ctl" -D "$PGDATA" -l "$PGDIR/server.log" -w -t 60 \
-        -o "-c listen_addresses=127.0.0.1 -p $PORT -k $SOCKDIR -c max_connections=100" start >&2 \
+        -o "-c listen_addresses=127.0.0.1 -p $PORT -k $SOCKDIR -c max_connections=200" start >&2 \
         || { log "start failed; the server log says:"; tail -n 20 "$PGDIR/server.log" >&2; exit 1; }
 fi
 
