@@ -215,10 +215,13 @@ def test_a_spectator_on_one_node_watches_a_drive_on_the_other(cluster):
     frames = [m for m in watched if m["type"] == "frame"]
     ticks = [f["tick"] for f in frames]
     assert len(frames) >= 8 and ticks == sorted(ticks)
-    # the very frames the participant's page got, tick for tick
+    # the very frames the participant's page got, tick for tick, plus the robot's estimate of the
+    # participant's selfishness, which spectators get (on any node) and the participant never does
     page = {m["tick"]: m for m in seen if m["type"] == "frame"}
+    assert not any("estimate" in m for m in page.values())
+    assert any("estimate" in f for f in frames)
     for f in frames:
-        assert page[f["tick"]] == f
+        assert page[f["tick"]] == {k: v for k, v in f.items() if k != "estimate"}
     assert ticks[-1] >= max(page) - 1
 
 
