@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import zipfile
 
@@ -20,13 +21,17 @@ def _collide(db, token: str, who: str) -> int:
     with db.session() as s:
         p = queries.participant_by_token(s, token)
         protocol = flow.protocol_of(p)
-        spec = flow.current_spec(p)
+        # both cars at the same speed (the drawn start speeds differ by up to several m/s, and a car
+        # turning toward one that pulls away can miss it): side by side, a turn into the other car hits
+        spec = dataclasses.replace(flow.current_spec(p), robot_speed_mps=flow.current_spec(p).human_speed_mps)
         trial_row = flow.begin_trial(s, p, planner_mode="exact", world="kinematic", safety="none")
+        trial_row.robot_speed_mps = spec.robot_speed_mps  # the row says the start the ticks start from
         model = TaskModel.from_protocol(protocol)
         trial = Trial(protocol, spec, KinematicWorld(model), model)
         trial.start()
         while not trial.done:
             h, r = trial.state.human, trial.state.robot
+            assert h is not None and r is not None, "a car left the road before the cars touched"
             toward_h = Action.LEFT if r.x > h.x else Action.RIGHT
             toward_r = Action.LEFT if h.x > r.x else Action.RIGHT
             trial.step(toward_h if who == HUMAN else Action.STAY, toward_r if who == ROBOT else Action.STAY)
