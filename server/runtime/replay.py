@@ -125,7 +125,8 @@ def load_stored(db: Database, trial_id: int) -> StoredTrial:
         spec = TrialSpec(index=trial.index, practice=trial.practice, road_length_m=trial.road_length_m,
                          alpha=trial.alpha, seed=trial.seed, human_lane=trial.human_lane,
                          robot_lane=trial.robot_lane, human_speed_mps=trial.human_speed_mps,
-                         robot_speed_mps=trial.robot_speed_mps, robot_colour=trial.robot_colour)
+                         robot_speed_mps=trial.robot_speed_mps, robot_colour=trial.robot_colour,
+                         adaptive=trial.adaptive_rule, view=trial.view)
         cols = [c.name for c in TickRow.__table__.columns]
         rows = [dict(zip(cols, r, strict=True)) for r in s.execute(
             select(*TickRow.__table__.columns).where(TickRow.trial_id == trial_id).order_by(TickRow.tick))]
@@ -179,7 +180,7 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
     # one without a deadline, so the replay does not depend on this machine's speed; the calls that did
     # stop at their deadline are driven from the record below.
     robot = PlannerRobot(protocol, stored.spec.alpha, mode=stored.planner_mode, budget_s=math.inf,
-                         safety_mode=stored.safety)
+                         safety_mode=stored.safety, adaptive=stored.spec.condition.adaptive)
     if stored.planner_mode == "paper" and all(r["planner_replayable"] is None for r in stored.ticks[1:]):
         report.notes.append("note: a paper-mode trial stored before calls cut by their budget were recorded: "
                             "a difference may be the time budget's, not the record's")

@@ -194,3 +194,28 @@ def test_the_replay_process_loads_libsumo_and_never_pyarrow(simulated):
             "'pyarrow' in sys.modules)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp)
     assert proc.stdout.split() == ["0", "identical", "True", "False", "False"], proc.stdout + proc.stderr
+
+
+def test_an_adaptive_robots_trial_replays_identically(tmp_path):
+    """The replay's robot follows the trial's adaptive rule (its alpha set from the estimate), as the
+    drive's did."""
+    from study_protocol.schema import Adaptive, Protocol
+
+    p = small_protocol()
+    conditions = p.conditions.model_copy(update={"adaptive": [Adaptive(rule="complement")]})
+    schedule = p.schedule.model_copy(update={"trials": 2, "assignment": "balanced"})
+    protocol = Protocol.model_validate(p.model_copy(update={"conditions": conditions, "schedule": schedule})
+                                       .model_dump())
+    url = f"sqlite:///{tmp_path / 'adaptive.sqlite'}"
+    run_virtual_study(url, protocol, participants=1, human=HumanSpec("gap"), world="kinematic", seed=4, jobs=1)
+    db = Database(url)
+    try:
+        with db.session() as s:
+            adaptive = list(s.scalars(select(Trial.id).where(Trial.adaptive_rule == "complement",
+                                                            Trial.outcome.is_not(None))))
+        assert len(adaptive) == 1
+        report = replay(load_stored(db, adaptive[0]))
+        assert report.identical, report.text()
+        assert report.ticks_compared > 10
+    finally:
+        db.dispose()
