@@ -19,22 +19,16 @@ AT_S = 5.0  # [s] the estimate is judged after this much driving
 WITHIN = 0.2  # an estimate this close to the truth counts as found
 
 
-def levels(trials: pd.DataFrame) -> pd.Series:
-    """Each trial's alpha level: its alpha, or `adaptive-<rule>` (fixed: `adaptive-fixed-<alpha>`)
-    (analysis.measures.robot_condition)."""
-    return robot_condition(trials)
-
-
 def level_order(protocol: Protocol, trials: pd.DataFrame) -> list:
     """The protocol's levels (fixed alphas, then adaptive labels), then any others in the data."""
     known = list(protocol.conditions.levels())
-    seen = list(dict.fromkeys(levels(trials)))
+    seen = list(dict.fromkeys(robot_condition(trials)))
     return known + sorted((v for v in seen if v not in known), key=lambda v: (isinstance(v, str), str(v)))
 
 
 def by_level(protocol: Protocol, trials: pd.DataFrame) -> pd.DataFrame:
     """Per alpha level (adaptive ones included): rewards, merge times, success and failure rates."""
-    lv = levels(trials)
+    lv = robot_condition(trials)
     rows = []
     for level in level_order(protocol, trials):
         sub = trials[lv == level]

@@ -156,7 +156,7 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
 
 def _estimate_paths(study: AnalysedStudy) -> list[tuple[str, pd.DataFrame]]:
     """E[alpha_H] over the first drive (with an estimate) of each alpha level."""
-    lv = estimate.levels(study.trials)
+    lv = robot_condition(study.trials)
     out = []
     for level in dict.fromkeys(lv):
         for _, tr in study.trials[lv == level].iterrows():

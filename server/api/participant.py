@@ -177,7 +177,6 @@ def join(study_token: str, request: Request, db: DbDep):
             return message_page("Study not open", "This study is not taking part in new participants right now. "
                                 "Please try again later.", status_code=409)
         protocol = queries.get_protocol(study)
-        full = rights.study_full(s, study)
         external_id = (request.query_params.get(protocol.crowdsourcing.external_id_param) or "").strip()[:200] or None
         label = (request.query_params.get("label") or "").strip()[:200] or None
         # a bot piloting the study says so; the flag only ever removes a participant from the analysis
@@ -198,7 +197,7 @@ def join(study_token: str, request: Request, db: DbDep):
                                 "To continue, open the study in the browser you started in, or go to the "
                                 "address your browser showed on your first visit (it contains /p/ and a "
                                 "long code).", status_code=409)
-        if p is None and full:
+        if p is None and rights.study_full(s, study):
             # the protocol's quota of completed participants is reached: nobody new is admitted
             return message_page("This study is full", "Thank you for your interest. This study has all the "
                                 "participants it needs and is not taking part in anyone new. You can close "

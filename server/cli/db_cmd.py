@@ -7,6 +7,8 @@ working directory). A bad URL, an unreachable database or a failed export prints
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -64,6 +66,33 @@ def _shown(url: str) -> str:
     return make_url(url).render_as_string(hide_password=True)
 
 
+@contextmanager
+def existing_database(db: str | None, verb: str, expected: tuple[type[Exception], ...] = ()) -> Iterator:
+    """The study database of ``--db`` for one command, which must exist already (a SQLite file is
+    never created here); `expected` errors and the database's own become one-line errors
+    (``cannot VERB URL: ...``), and the engine is disposed of whatever happens."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server.db import Database
+    from server.db.engine import sqlite_path
+
+    url = _url(db)
+    path = sqlite_path(url)
+    if path is not None and not path.exists():
+        raise _fail(f"no database file at {path.resolve()}")
+    database = None
+    try:
+        database = Database(url)
+        yield database
+    except expected as exc:
+        raise _fail(str(exc)) from None
+    except (SQLAlchemyError, OSError) as exc:
+        raise _fail(f"cannot {verb} {_shown(url)}: {_one_line(exc)}") from None
+    finally:
+        if database is not None:
+            database.dispose()
+
+
 @app.command()
 def migrate(db: DbOption = None) -> None:
     """Upgrade the database to the newest schema (creates a SQLite file if there is none)."""
@@ -94,28 +123,11 @@ def export(
     study: Annotated[int | None, typer.Option("--study", help="export only this study id")] = None,
 ) -> None:
     """Export participants, trials, responses and ticks as tidy CSV (+ Parquet) with a codebook."""
-    from sqlalchemy.exc import SQLAlchemyError
-
-    from server.db import Database
-    from server.db.engine import sqlite_path
     from server.db.export import ExportError
     from server.db.export import export as run_export
 
-    url = _url(db)
-    path = sqlite_path(url)
-    if path is not None and not path.exists():
-        raise _fail(f"no database file at {path.resolve()}")
-    database = None
-    try:
-        database = Database(url)
+    with existing_database(db, "export", (ExportError,)) as database:
         files = run_export(database, out, study_id=study)
-    except ExportError as exc:
-        raise _fail(str(exc)) from None
-    except (SQLAlchemyError, OSError) as exc:
-        raise _fail(f"cannot export {_shown(url)}: {_one_line(exc)}") from None
-    finally:
-        if database is not None:
-            database.dispose()
     typer.echo(f"wrote {len(files)} files to {out}: {', '.join(sorted(p.name for p in files.values()))}")
 
 
@@ -129,29 +141,12 @@ def archive(
 ) -> None:
     """The citable study archive: export tables, codebook, datapackage.json (Frictionless),
     dataset_description.json (Psych-DS), protocol files and hash, provenance, dependency versions, report."""
-    from sqlalchemy.exc import SQLAlchemyError
-
-    from server.db import Database
     from server.db.archive import write_archive
-    from server.db.engine import sqlite_path
     from server.db.export import ExportError
 
-    url = _url(db)
-    path = sqlite_path(url)
-    if path is not None and not path.exists():
-        raise _fail(f"no database file at {path.resolve()}")
     if out.exists() and out.is_dir():
         raise _fail(f"--out {out} is a folder; give the zip file to write")
-    database = None
-    try:
-        database = Database(url)
+    with existing_database(db, "archive", (ExportError,)) as database:
         result = write_archive(database, out, study_id=study, include_simulated=include_simulated or None)
-    except ExportError as exc:
-        raise _fail(str(exc)) from None
-    except (SQLAlchemyError, OSError) as exc:
-        raise _fail(f"cannot archive {_shown(url)}: {_one_line(exc)}") from None
-    finally:
-        if database is not None:
-            database.dispose()
     made = "with the report" if result.report else f"without a report ({result.report_reason})"
     typer.echo(f"wrote {out}: {len(result.files)} files in {result.folder}/, {made}")

@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 
 from server.cli import app
-from server.cli.db_cmd import DbOption, _fail, _one_line, _shown, _url
+from server.cli.db_cmd import DbOption, _fail, _one_line, existing_database
 
 
 @app.command()
@@ -26,34 +26,17 @@ def replay(
 ) -> None:
     """Re-run a stored trial from its protocol, seeds and recorded human actions; print `identical`
     or the first tick that differs and by how much."""
-    from sqlalchemy.exc import SQLAlchemyError
-
-    from server.db import Database
-    from server.db.engine import sqlite_path
     from server.db.models import WORLDS
     from server.runtime.replay import ReplayError, load_stored, write_fcd
     from server.runtime.replay import replay as run_replay
 
     if world is not None and world not in WORLDS:
         raise _fail(f"--world must be one of {', '.join(WORLDS)}")
-    url = _url(db)
-    path = sqlite_path(url)
-    if path is not None and not path.exists():
-        raise _fail(f"no database file at {path.resolve()}")
-    database = None
-    try:
-        database = Database(url)
+    with existing_database(db, "read", (ReplayError,)) as database:
         if not database.is_current():
             raise _fail(f"the database is at migration {database.current_revision() or '(none)'}, this code at "
                         f"{database.head_revision()}; run `merge-study migrate` first")
         stored = load_stored(database, trial)
-    except ReplayError as exc:
-        raise _fail(str(exc)) from None
-    except (SQLAlchemyError, OSError) as exc:
-        raise _fail(f"cannot read {_shown(url)}: {_one_line(exc)}") from None
-    finally:
-        if database is not None:
-            database.dispose()
     if fcd is not None:
         try:
             write_fcd(stored, fcd)

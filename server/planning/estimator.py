@@ -30,7 +30,7 @@ from scipy.special import logsumexp
 from server.planning.exact import _collide_steps
 from server.planning.tree import CarTree
 from server.sim.model import N_ACTIONS, Action, CarState, TaskModel
-from study_protocol.schema import Adaptive, Protocol
+from study_protocol.schema import Protocol
 
 _EPS = 1e-12  # float slack between a bound and the same value summed in another order
 MOTION_TOLERANCE = 1e-6  # [m], [m/s]: read-back rounding tolerated when matching observed motion to actions
@@ -180,14 +180,14 @@ class SelfishnessEstimator:
     def reset(self) -> None:
         self.log_posterior = self.log_prior.copy()
         self._ticks = 0
+        self._derive()
 
-    @property
-    def posterior(self) -> np.ndarray:
-        return np.exp(self.log_posterior)
-
-    @property
-    def mean(self) -> float:
-        return float(self.posterior @ self.grid)
+    def _derive(self) -> None:
+        """The posterior, its mean and their rounded record: once per update, not once per tick
+        (the posterior changes once per planner step, the record is read every tick)."""
+        self.posterior = np.exp(self.log_posterior)
+        self.mean = float(self.posterior @ self.grid)
+        self._rounded = (round(self.mean, 9), [round(float(p), 9) for p in self.posterior])
 
     def observe(self, human_before: CarState, human_after: CarState, robot_before: CarState, human_goal: int,
                 robot_goal: int) -> bool:
@@ -199,17 +199,13 @@ class SelfishnessEstimator:
         q = grid_q_values(self.model, human_before, human_goal, robot_before, robot_goal, self.horizon, self.grid)
         self.log_posterior = posterior_update(self.log_posterior, q,
                                               observed_actions(self.model, human_before, human_after), self.beta)
+        self._derive()
         return True
 
     def record(self, updated: bool, elapsed_ms: float) -> EstimateRecord:
-        return EstimateRecord(mean=round(self.mean, 9), posterior=[round(float(p), 9) for p in self.posterior],
-                              updated=updated, elapsed_ms=elapsed_ms)
+        mean, posterior = self._rounded
+        return EstimateRecord(mean=mean, posterior=list(posterior), updated=updated, elapsed_ms=elapsed_ms)
 
 
-def adaptive_alpha(rule: str, mean: float, fixed: float | None = None) -> float:
-    """The robot's alpha under an adaptive condition's rule (study_protocol/schema.py, `Adaptive`)."""
-    return Adaptive(rule=rule, alpha=fixed).robot_alpha(mean)
-
-
-__all__ = ["EstimateRecord", "SelfishnessEstimator", "adaptive_alpha", "grid_q_values", "log_likelihood",
+__all__ = ["EstimateRecord", "SelfishnessEstimator", "grid_q_values", "log_likelihood",
            "observed_actions", "posterior_update"]

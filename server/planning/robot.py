@@ -74,10 +74,13 @@ class PlannerRobot(Controller):
 
     def act(self, obs: Observation) -> Decision:
         estimate = self._estimate(obs)
-        decision = self._act(obs)
+        # paper mode's budget is the tick's: the estimate spent part of it already (what is left, but
+        # at least a few ms: the search must be able to return a plan)
+        left = self.budget_s - estimate["estimator_ms"] / 1e3
+        decision = self._act(obs, max(left, min(self.budget_s, _MIN_REPLAN_S)))
         return Decision(decision.action, info={**decision.info, **estimate})
 
-    def _act(self, obs: Observation) -> Decision:
+    def _act(self, obs: Observation, budget_s: float) -> Decision:
         if obs.other is None and self.params.model.lane(obs.me.x) == obs.my_goal:
             # Alone in its goal lane the robot drives on to the end of the road. The model pays the same
             # for any speed there and does not see the road's end, so its optimum is to crawl (a slow
@@ -87,7 +90,7 @@ class PlannerRobot(Controller):
                                           "human_action": None, "mode": "drive-on",
                                           "safety": self.safety, **_NO_LAYER, "replayable": True,
                                           "tiebreak_state": None})
-        kwargs = dict(mode=self.mode, budget_s=self.budget_s if self.mode == "paper" else None)
+        kwargs = dict(mode=self.mode, budget_s=budget_s if self.mode == "paper" else None)
         result = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng, **kwargs)
         chosen, shown, layer = result.robot_action, result, _NO_LAYER
         if self.safety != "none" and obs.other is not None:
@@ -131,7 +134,7 @@ class PlannerRobot(Controller):
         record["safety_override"] = True
         if chk.safe.any():  # the best safe first action, by the exact value of the restricted problem
             if self.mode == "paper":  # the anytime search shares one budget per tick between both calls
-                kwargs = {**kwargs, "budget_s": max(self.budget_s - result.elapsed_ms / 1e3, _MIN_REPLAN_S)}
+                kwargs = {**kwargs, "budget_s": max(kwargs["budget_s"] - result.elapsed_ms / 1e3, _MIN_REPLAN_S)}
             best = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng,
                         first_mask=chk.safe, **kwargs)
             return best.robot_action, best, record

@@ -12,3 +12,17 @@ def join_and_answer_demographics(page, url: str, *, gender: str = "female", age:
     page.fill("#age", str(age))
     page.check("#licence-yes" if licence else "#licence-no")
     page.click("#demographics-submit")
+
+
+def open_admin_page(browser, base: str, username: str, password: str, errors: list[str]):
+    """A new admin tab, logged in through the login page (it lands on the studies list); page errors
+    are appended to `errors`."""
+    admin = browser.new_page(viewport={"width": 1400, "height": 900})
+    admin.on("pageerror", lambda exc: errors.append(str(exc)))
+    admin.goto(base + "/admin#/studies")
+    admin.wait_for_url("**/admin/login**")
+    admin.fill("#username", username)
+    admin.fill("#password", password)
+    admin.click("#login-submit")
+    admin.wait_for_selector("#new-study")
+    return admin

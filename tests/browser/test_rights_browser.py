@@ -29,7 +29,7 @@ from sqlalchemy import select
 from server.auth import hash_password
 from server.db import queries
 from server.db.models import ClientMeasurement, Deletion, Participant, Trial, utcnow
-from tests.browser.pages import join_and_answer_demographics
+from tests.browser.pages import join_and_answer_demographics, open_admin_page
 from tests.integration.live_server import join_and_reach_trial, live_server, quick_protocol
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
@@ -158,14 +158,7 @@ def test_withdrawal_deletion_quota_measurements_and_pilot_in_the_browser(browser
         phone.close()
 
         # the experimenter: quota, deletion with a reason, the audit, a pilot
-        admin = browser.new_page(viewport={"width": 1400, "height": 900})
-        admin.on("pageerror", lambda exc: errors.append(str(exc)))
-        admin.goto(server.base + "/admin#/studies")
-        admin.wait_for_url("**/admin/login**")
-        admin.fill("#username", USERNAME)
-        admin.fill("#password", PASSWORD)
-        admin.click("#login-submit")
-        admin.wait_for_selector("#new-study")
+        admin = open_admin_page(browser, server.base, USERNAME, PASSWORD, errors)
         admin.goto(f"{server.base}/admin#/studies/{study_id}/dashboard")
         admin.wait_for_selector("#card-quota")
         assert admin.inner_text("#card-quota .value") == "1 / 1"

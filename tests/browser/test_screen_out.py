@@ -11,7 +11,7 @@ from server.auth import hash_password
 from server.db import queries
 from server.db.models import Event, Participant, Trial
 from server.runtime import flow
-from tests.browser.pages import join_and_answer_demographics
+from tests.browser.pages import join_and_answer_demographics, open_admin_page
 from tests.integration.live_server import live_server
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration]
@@ -54,14 +54,7 @@ def test_no_licence_is_screened_out_and_the_dashboard_counts_it(browser, tmp_pat
             public_id, study_id = p.public_id, p.study_id
 
         # the experimenter's dashboard counts them, says so in their row and lists the exclusion
-        admin = browser.new_page(viewport={"width": 1400, "height": 900})
-        admin.on("pageerror", lambda exc: errors.append(str(exc)))
-        admin.goto(server.base + "/admin#/studies")
-        admin.wait_for_url("**/admin/login**")
-        admin.fill("#username", USERNAME)
-        admin.fill("#password", PASSWORD)
-        admin.click("#login-submit")
-        admin.wait_for_selector("#new-study")
+        admin = open_admin_page(browser, server.base, USERNAME, PASSWORD, errors)
         admin.goto(f"{server.base}/admin#/studies/{study_id}/dashboard")
         admin.wait_for_selector("#card-screened-out")
         assert admin.inner_text("#card-screened-out .value") == "1"

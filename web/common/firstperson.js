@@ -19,8 +19,6 @@
 import * as THREE from "/web/vendor/three/three.module.min.js";
 import { INDICATOR_COLOUR, clamp, indicatorLit, interpolateFrame } from "/web/common/road.js";
 
-export { webglAvailable } from "/web/common/webgl.js";
-
 const EYE_HEIGHT_M = 1.2; // the driver's eye above the road [m]
 const EYE_LEFT_M = 0.35; // the driver sits left of the car's centre line (right-hand traffic) [m]
 const EYE_BACK_M = 0.3; // and a little behind its centre [m]
@@ -205,11 +203,7 @@ export class FirstPersonView {
   _buildWorld() {
     if (this.world) {
       this.scene.remove(this.world);
-      this.world.traverse((o) => {
-        o.geometry?.dispose();
-        o.material?.map?.dispose();
-        o.material?.dispose();
-      });
+      disposeTree(this.world);
     }
     const w = new THREE.Group();
     const { lengthM, widthM, lanes, laneWidthM } = this.road;
@@ -296,7 +290,12 @@ export class FirstPersonView {
     }
     this.world = w;
     this.scene.add(w);
-    if (this.cars) for (const c of Object.values(this.cars)) this.scene.remove(c);
+    if (this.cars) {
+      for (const c of Object.values(this.cars)) {
+        this.scene.remove(c);
+        disposeTree(c);
+      }
+    }
     this.cars = {
       human: makeCar(this.car.lengthM, this.car.widthM, this.humanColour),
       robot: makeCar(this.car.lengthM, this.car.widthM, this.robotColour),
@@ -370,12 +369,17 @@ export class FirstPersonView {
   }
 
   resize() {
+    // called every frame: the renderer is touched only when the canvas or the pixel ratio changed
+    // (setPixelRatio resizes the drawing buffer each time it is called)
     const dpr = Math.max(1, window.devicePixelRatio || 1);
     const cssW = Math.max(1, this.canvas.clientWidth);
     const cssH = Math.max(1, this.canvas.clientHeight);
-    this.renderer.setPixelRatio(dpr);
-    const size = this.renderer.getSize(new THREE.Vector2());
-    if (size.x !== cssW || size.y !== cssH) this.renderer.setSize(cssW, cssH, false);
+    const last = this._size;
+    if (!last || last.dpr !== dpr || last.w !== cssW || last.h !== cssH) {
+      this.renderer.setPixelRatio(dpr);
+      this.renderer.setSize(cssW, cssH, false);
+      this._size = { dpr, w: cssW, h: cssH };
+    }
     return { w: cssW, h: cssH };
   }
 
@@ -520,13 +524,17 @@ export class FirstPersonView {
 
   dispose() {
     // give the WebGL context back at once: a study makes one per drive, and browsers keep only a few
-    this.world?.traverse((o) => {
-      o.geometry?.dispose();
-      o.material?.map?.dispose();
-      o.material?.dispose();
-    });
-    this.speedoTexture.dispose();
+    for (const obj of [this.world, ...Object.values(this.cars ?? {}), this.speedo]) if (obj) disposeTree(obj);
     this.renderer.dispose();
     this.renderer.forceContextLoss();
   }
+}
+
+/** Give back the GPU buffers and textures of an object and everything below it. */
+function disposeTree(root) {
+  root.traverse((o) => {
+    o.geometry?.dispose();
+    o.material?.map?.dispose();
+    o.material?.dispose();
+  });
 }

@@ -163,7 +163,11 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
                             participants=participants, conditions=conditions, balance=_balance(conditions),
                             exclusions=exclusions,
                             screened_out=sum(p.step == flow.SCREENED_OUT for p in people.values()),
-                            quota=QuotaOut(completed=rights.completed_count(s, study),
-                                           max_completed=protocol.recruitment.max_completed,
-                                           full=rights.study_full(s, study)),
+                            quota=_quota(s, study, protocol),
                             client_flags=client_flags(s, study, protocol))
+
+
+def _quota(s, study, protocol) -> QuotaOut:
+    """Completed participants against the protocol's quota (counted once; `rights.study_full`'s rule)."""
+    completed, quota = rights.completed_count(s, study), protocol.recruitment.max_completed
+    return QuotaOut(completed=completed, max_completed=quota, full=quota is not None and completed >= quota)

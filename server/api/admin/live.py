@@ -54,7 +54,8 @@ def _other_nodes_rows(request: Request) -> list[LiveRow]:
             rows.append(LiveRow(
                 public_id=row.public_id, label=p.label, study_id=p.study_id, trial_id=trial.id,
                 trial_index=trial.index, trials_total=sched.practice_trials + sched.trials, practice=trial.practice,
-                road_length_m=trial.road_length_m, alpha=trial.alpha, state=row.state, tick=row.tick, t_s=row.t_s,
+                road_length_m=trial.road_length_m, alpha=trial.alpha, adaptive_rule=trial.adaptive_rule,
+                state=row.state, tick=row.tick, t_s=row.t_s,
                 running_for_s=round((now - row.started_at).total_seconds(), 1), connected=row.connected,
                 spectators=row.spectators, node_id=row.node_id,
                 lateness=LatenessOut(last_ms=_round(row.lateness_last_ms), mean_ms=_round(row.lateness_mean_ms),
