@@ -23,6 +23,8 @@ INDICATOR_OFF = "#5a4a1a"  # web/common/firstperson.js, COLOURS.indicatorOff
 FRAME = "() => window.__driveDebug?.frame ?? null"  # null once the drive's page has gone
 GAP_M = 6.0  # the other car this far ahead or behind (centre to centre) is "ahead" or "behind"
 CAR_LENGTH_M = 5.0  # the protocol's car.length_m
+CLEAR_M = CAR_LENGTH_M + 1.0  # the other car this far ahead or behind is clear of the participant's
+FAR_M = 14.0  # ... and at most this far when the car is checked in its picture
 
 
 def _rgb(colour: str) -> np.ndarray:
@@ -30,11 +32,12 @@ def _rgb(colour: str) -> np.ndarray:
 
 
 def _first_person_protocol():
-    """Two short drives in the first-person view (no practice; a 25 s time cap at the latest), the cars
+    """Two short drives in the first-person view (no practice; a 3 s countdown, in which the test holds
+    its key down; a 25 s time cap at the latest), the cars
     starting side by side, the participant's at 15 m/s and the robot's at 12: one with a selfish robot
     (alpha 1), which does not hold back when the participant brakes, one with a considerate robot (alpha
     0.2), which lets a participant who speeds up pass (balanced: one of each, in either order)."""
-    p = quick_protocol(countdown_s=1, trials=2, alphas=[0.2, 1.0], practice_road_m=150.0, time_cap_s=25.0)
+    p = quick_protocol(countdown_s=3, trials=2, alphas=[0.2, 1.0], practice_road_m=150.0, time_cap_s=25.0)
     return p.model_copy(update={
         "start": p.start.model_copy(update={"robot_speed_mean_mps": 12.0, "robot_speed_sd_mps": 0.0}),
         "conditions": p.conditions.model_copy(update={"road_lengths_m": [150.0]}),
@@ -100,9 +103,10 @@ def _lamp_state(page, where: str, end: str) -> str | None:
 
 def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, lamps: set) -> None:
     """Hold `key` until the robot is GAP_M ahead of (ahead=True) or behind the participant's car. On the
-    way, the first time the robot signals with its lamp in a picture (its rear lamp through the windscreen
-    when ahead, its front lamp in a mirror when behind), add what the lamp's spot shows over time to
-    `lamps` (`_blink_states`)."""
+    way, while the robot signals clear of the participant's car (CLEAR_M ahead or behind, so that no part
+    of that car hides its lamp) with its lamp in a picture (its rear lamp through the windscreen when
+    ahead, its front lamp in a mirror when behind), add what the lamp's spot shows over time to `lamps`
+    (`_blink_states`), until both states are seen: the key stays held for that past GAP_M, up to FAR_M."""
     pictures, end = (("main",), "rear") if ahead else (("rear", "left", "right"), "front")
     page.keyboard.down(key)
     try:
@@ -111,19 +115,35 @@ def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, lamps: set) -
             f = page.evaluate(FRAME)
             if f and f.get("robot") and f.get("human"):
                 gap = f["robot"]["y"] - f["human"]["y"]
-                if (gap > GAP_M) if ahead else (gap < -GAP_M):
+                there = (gap > GAP_M) if ahead else (gap < -GAP_M)
+                watching = f.get("robot_signal") and lamps != {"lit", "dark"} and (gap > 0) == ahead
+                if watching and abs(gap) >= CLEAR_M and _watch_lamp(page, pictures, end, lamps):
+                    continue  # that took a while: look at the drive again
+                if there and (not watching or abs(gap) >= FAR_M):
                     return
-                if f.get("robot_signal") and lamps != {"lit", "dark"} and (gap > 0) == ahead:
-                    for where in pictures:
-                        look = _look(page, where, end)
-                        _go_on(page)
-                        if look and look[end]:
-                            lamps |= _blink_states(page, where, end)
-                            break
             page.wait_for_timeout(60)
         raise AssertionError(f"the other car never got {'ahead' if ahead else 'behind'} with {key} held: {f}")
     finally:
         page.keyboard.up(key)
+
+
+def _watch_lamp(page, pictures: tuple[str, ...], end: str, lamps: set) -> bool:
+    """Add to `lamps` what the robot's signalling lamp (`end`) shows over time in the first of `pictures`
+    that has both it and the middle of that end of the car (6 px inside the picture: the car is in view,
+    not just the lamp's point at a picture's edge) (`_blink_states`); False when no picture has them."""
+    for where in pictures:
+        look = _look(page, where, end)
+        rect = page.evaluate("([w]) => window.__driveDebug.view.rects[w]", [where])
+        _go_on(page)
+        if look and look[end] and _inside(look["centre"], rect):
+            lamps |= _blink_states(page, where, end)
+            return True
+    return False
+
+
+def _inside(point: dict | None, rect: dict, margin: float = 6) -> bool:
+    return bool(point) and (rect["x"] + margin <= point["x"] <= rect["x"] + rect["w"] - margin
+                            and rect["y"] + margin <= point["y"] <= rect["y"] + rect["h"] - margin)
 
 
 def _blink_states(page, where: str, end: str) -> set[str]:
@@ -153,10 +173,7 @@ def _mirror_showing_robot(page) -> str:
         look = _look(page, mirror, "front")
         rect = page.evaluate("([m]) => window.__driveDebug.view.rects[m]", [mirror])
         _go_on(page)
-        c = look and look["centre"]
-        inside = c and (rect["x"] + 6 <= c["x"] <= rect["x"] + rect["w"] - 6
-                        and rect["y"] + 6 <= c["y"] <= rect["y"] + rect["h"] - 6)
-        if inside:
+        if look and _inside(look["centre"], rect):
             return mirror
     raise AssertionError(f"the car behind is in no mirror: {page.evaluate(FRAME)}")
 
@@ -202,21 +219,25 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
             page.click('.answer[data-q="q2"][data-value="1"]')
             page.click("#answers-submit")
         page.wait_for_selector("canvas#road[data-view=first-person]", state="visible", timeout=30_000)
-        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
-        assert page.evaluate("() => window.__driveDebug.viewKind") == "first-person"
         with server.db().session() as s:
             trial = s.scalars(queries.select(queries.Trial).join(queries.Participant)
                               .where(queries.Participant.label == "fp", queries.Trial.index == index)).one()
             colour, view, alpha = trial.robot_colour, trial.view, trial.alpha
         assert view == "first-person"
+        # the key goes down during the countdown (a key held then counts from the start): however slow
+        # the machine, the participant brakes or speeds up from the first tick, not some metres later
+        key = "ArrowDown" if alpha == 1.0 else "ArrowUp"
+        page.keyboard.down(key)
+        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
+        assert page.evaluate("() => window.__driveDebug.viewKind") == "first-person"
         if alpha == 1.0:
             # brake: the selfish robot passes, ahead through the windscreen (signalling, to move over)
-            _hold_key_until(page, "ArrowDown", ahead=True, timeout_s=12, lamps=lamps)
+            _hold_key_until(page, key, ahead=True, timeout_s=12, lamps=lamps)
             _check_car(page, "main", colour, "rear")
             seen.add("ahead")
         else:
             # speed up: the considerate robot drops behind, into a mirror (the rear-view one or a side one)
-            _hold_key_until(page, "ArrowUp", ahead=False, timeout_s=12, lamps=lamps)
+            _hold_key_until(page, key, ahead=False, timeout_s=12, lamps=lamps)
             _check_car(page, _mirror_showing_robot(page), colour, "front")
             seen.add("behind")
     assert seen == {"ahead", "behind"}

@@ -406,7 +406,9 @@ class DriveSession {
     this.countdownTick = this.buffer.latest?.tick ?? -1;
     this._showCountdown(String(msg.seconds));
     clearTimeout(this.timers.countdown);
-    this.timers.countdown = setTimeout(() => this._hideCountdown(), COUNTDOWN_FALLBACK_MS);
+    // the number goes after a while even if the drive is slow to move; "Go!" still comes with the
+    // first frame that moves (countdownTick stays set for it)
+    this.timers.countdown = setTimeout(() => { this.countdownEl.hidden = true; }, COUNTDOWN_FALLBACK_MS);
   }
 
   _onPaused(msg) {
