@@ -16,9 +16,18 @@ own trees. Two observations keep the trees cheap:
 
 Positions are computed with the same floating-point operations as `TaskModel.step_arrays`, so a
 tree node's state equals the model's state after the same actions exactly.
+
+Motion graphs are kept, per process, in a small cache by (model, car's root, horizon)
+(`GraphCache`): a car that holds its speed in its lane, or a plan and the estimate made from the same
+state, asks for the same graph again. A graph is read-only once built, and a state's values depend
+only on the state, so a tree over a cached graph built with other roots is the same tree.
 """
 
 from __future__ import annotations
+
+import os
+import threading
+from collections import OrderedDict
 
 import numpy as np
 
@@ -155,6 +164,71 @@ class MotionGraph:
                                                    self.chain_reward[k + 1][nxt, prefs]], axis=2)
 
 
+Root = tuple[float, float, int]  # a car's (x, v, goal lane) at the start of a plan
+
+
+class GraphCache:
+    """The motion graphs built last, by (model, root, horizon): an LRU of at most `size` roots.
+
+    `graphs` returns a (graph, root index) per root asked for; the roots not in the cache are built
+    together as one graph (half the array operations of two), which is then kept under each of them.
+    About 150-350 kB per graph; the default of 32 roots keeps at most a few MB per process
+    (`MERGE_STUDY_GRAPH_CACHE`, 0 turns the cache off). Thread-safe: a lock guards the table, and a
+    graph is never written after it is built.
+    """
+
+    def __init__(self, size: int):
+        self.size = max(int(size), 0)
+        self._table: OrderedDict[tuple, tuple[MotionGraph, int]] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def graphs(self, model: TaskModel, roots: list[Root], horizon: int) -> list[tuple[MotionGraph, int]]:
+        roots = [(float(x), float(v), int(g)) for x, v, g in roots]
+        keys = [(model, r, horizon) for r in roots]
+        found: list[tuple[MotionGraph, int] | None] = [None] * len(roots)
+        with self._lock:
+            for i, key in enumerate(keys):
+                got = self._table.get(key)
+                if got is not None:
+                    self._table.move_to_end(key)
+                    found[i] = got
+        missing = [i for i, got in enumerate(found) if got is None]
+        if missing:
+            graph = MotionGraph(model, [roots[i] for i in missing], horizon)
+            for j, i in enumerate(missing):
+                found[i] = (graph, j)
+        with self._lock:
+            self.hits += len(roots) - len(missing)
+            self.misses += len(missing)
+            if self.size:
+                for i in missing:
+                    self._table[keys[i]] = found[i]
+                    self._table.move_to_end(keys[i])
+                while len(self._table) > self.size:
+                    self._table.popitem(last=False)
+        return found
+
+    def clear(self) -> None:
+        with self._lock:
+            self._table.clear()
+            self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._table)
+
+
+def _cache_size() -> int:
+    raw = os.environ.get("MERGE_STUDY_GRAPH_CACHE", "32")
+    try:
+        return max(int(raw), 0)
+    except ValueError:
+        raise ValueError(f"MERGE_STUDY_GRAPH_CACHE={raw!r} is not a whole number of graphs") from None
+
+
+GRAPHS = GraphCache(_cache_size())
+
+
 class _Level:
     """Growable arrays of the tree nodes after k planner steps."""
 
@@ -187,14 +261,16 @@ class _Level:
 class CarTree:
     """Every allowed plan of one car over `horizon` planner steps; nodes are built on demand.
 
-    Node ids are per level; the root is node 0 of level 0. `graph` and `root` let two trees share
-    one motion graph (see `pair`).
+    Node ids are per level; the root is node 0 of level 0. `graph` and `root` give the motion graph
+    and the car's root in it (default: the cache's graph of this car, `GRAPHS`; see also `pair`).
     """
 
     def __init__(self, model: TaskModel, car: CarState, goal_lane: int, horizon: int,
                  graph: MotionGraph | None = None, root: int = 0):
         self.horizon = horizon
-        self.graph = graph or MotionGraph(model, [(car.x, car.v, goal_lane)], horizon)
+        if graph is None:
+            ((graph, root),) = GRAPHS.graphs(model, [(car.x, car.v, goal_lane)], horizon)
+        self.graph = graph
         steps = model.sim_steps_per_planner_step
         self.levels = [_Level(steps, 1)] + [_Level(steps) for _ in range(horizon)]
         self.levels[0].append(np.full(1, root, dtype=np.int64), np.full(1, -1), np.full(1, -1),
@@ -203,9 +279,11 @@ class CarTree:
     @classmethod
     def pair(cls, model: TaskModel, human: CarState, human_goal: int, robot: CarState, robot_goal: int,
              horizon: int) -> tuple[CarTree, CarTree]:
-        """Both cars' trees over one shared motion graph."""
-        graph = MotionGraph(model, [(human.x, human.v, human_goal), (robot.x, robot.v, robot_goal)], horizon)
-        return (cls(model, human, human_goal, horizon, graph, 0), cls(model, robot, robot_goal, horizon, graph, 1))
+        """Both cars' trees, over the cache's graphs (a car missing from it: both missing ones built
+        as one shared motion graph)."""
+        (gh, ih), (gr, ir) = GRAPHS.graphs(model, [(human.x, human.v, human_goal), (robot.x, robot.v, robot_goal)],
+                                           horizon)
+        return (cls(model, human, human_goal, horizon, gh, ih), cls(model, robot, robot_goal, horizon, gr, ir))
 
     def children(self, k: int, nodes: np.ndarray) -> np.ndarray:
         """(node, action) -> child node id at level k+1 (-1: not allowed), building missing children."""
