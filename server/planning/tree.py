@@ -172,7 +172,7 @@ class GraphCache:
 
     `graphs` returns a (graph, root index) per root asked for; the roots not in the cache are built
     together as one graph (half the array operations of two), which is then kept under each of them.
-    About 150-350 kB per graph; the default of 32 roots keeps at most a few MB per process
+    About 150-350 kB per graph; the default of 16 roots keeps at most a few MB per process
     (`MERGE_STUDY_GRAPH_CACHE`, 0 turns the cache off). Thread-safe: a lock guards the table, and a
     graph is never written after it is built.
     """
@@ -219,7 +219,7 @@ class GraphCache:
 
 
 def _cache_size() -> int:
-    raw = os.environ.get("MERGE_STUDY_GRAPH_CACHE", "32")
+    raw = os.environ.get("MERGE_STUDY_GRAPH_CACHE", "16")
     try:
         return max(int(raw), 0)
     except ValueError:
