@@ -144,6 +144,8 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("safety", "string", "", "the safety layer over the robot's planner: viable, one-step, or none (the "
            "planner as published); empty for trials stored before the layer existed"),
         _c("world", "string", "", "the simulator the trial ran in: sumo or kinematic"),
+        _c("node_id", "string", "", "the server node that ran the trial (MERGE_STUDY_NODE_ID; several nodes on one "
+           "database); empty: a headless or virtual trial, or stored before it was recorded"),
         _c("tiebreak_seed", "integer", "", "seed of the robot planner's tie-break generator in this trial "
            "(merge-study replay; empty: stored before it was recorded)"),
         _c("planner_budget_s", "float", "s", "paper mode's time budget per planner call as it ran (empty: exact "
@@ -245,6 +247,9 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("planner_replayable", "boolean", "", "False: that step's paper-mode planner call stopped at its time "
            "budget, so its result depends on wall time and a replay drives the stored action (empty: no planner "
            "call, or stored before it was recorded)"),
+        _c("planner_tiebreak_state", "string", "", "for a planner call that stopped at its budget "
+           "(planner_replayable False): the tie-break generator's state after it, as JSON, which a replay goes "
+           "on from; empty otherwise"),
         _c("estimate_mean", "float", "", "the robot's estimate of the human's selfishness, E[alpha_H] under its "
            "posterior, when it chose that step's action (never shown to the participant)"),
         _c("estimate", "string", "", "that posterior: a JSON list of probabilities, one per value of the "
@@ -459,7 +464,7 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
             "human_start_lane": r.human_lane, "robot_start_lane": r.robot_lane,
             "human_goal_lane": r.robot_lane, "robot_goal_lane": r.human_lane,
             "human_start_speed_mps": r.human_speed_mps, "robot_start_speed_mps": r.robot_speed_mps,
-            "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world, "view": r.view,
+            "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world, "node_id": r.node_id, "view": r.view,
             "tiebreak_seed": r.tiebreak_seed, "planner_budget_s": r.planner_budget_s, "outcome": r.outcome,
             "collision": r.collision, "collision_cause": r.collision_cause,
             "human_success": r.human_success, "robot_success": r.robot_success,
@@ -510,6 +515,7 @@ def _tick_rows(conn: Connection, where) -> Iterable[dict]:
             "planner_elapsed_ms": r.planner_elapsed_ms, "planner_exact": r.planner_exact,
             "planner_nodes": r.planner_nodes, "safety_override": r.safety_override,
             "safety_rejected": r.safety_rejected, "planner_replayable": r.planner_replayable,
+            "planner_tiebreak_state": r.tiebreak_state,
             "estimate_mean": r.estimate_mean, "estimate": r.estimate,
             "estimate_updated": r.estimate_updated, "estimator_ms": r.estimator_ms, "robot_alpha": r.robot_alpha,
         }

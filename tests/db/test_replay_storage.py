@@ -41,3 +41,23 @@ def test_a_budget_cut_paper_mode_trial_replays_from_either_backend(db, db_url, p
     report = replay(stored)  # the stored action driven there, reported; every other tick checked
     assert report.identical and report.not_replayable == cut, report.text()
     assert f"{len(cut)} tick(s) not replayable" in report.text()
+
+
+def test_the_export_carries_a_cut_calls_tiebreak_state(db, db_url, protocol, tmp_path):
+    import csv
+
+    from server.db.export import export
+
+    p = protocol.model_copy(update={"planner": protocol.planner.model_copy(update={"mode": "paper",
+                                                                                   "budget_s": 0.0002})})
+    p = p.model_copy(update={"trial": p.trial.model_copy(update={"time_cap_s": 2.0})})
+    summary = simulate_one(p, world="kinematic", road=100.0, alpha=0.6, seed=9, human="gap", db_url=db_url)
+    stored = {k["tick"]: k for k in load_stored(db, summary["trial_id"]).ticks}
+    files = export(db, tmp_path / "out")
+    with open(files["ticks"], newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["trial_id"]) == summary["trial_id"]]
+    assert len(rows) == len(stored)
+    cut = [r for r in rows if r["planner_replayable"] == "False"]
+    assert cut, "no call stopped at its budget: nothing to check"
+    for r in rows:
+        assert r["planner_tiebreak_state"] == (stored[int(r["tick"])]["tiebreak_state"] or "")

@@ -88,7 +88,8 @@ def write_participant(db, protocol, *, seed: int = 7001, simulated: bool = False
         with db.session() as s:
             p = s.get(Participant, pid)
             q.set_step(s, p, "trial", current_trial_index=spec.index)
-            trial = q.start_trial(s, p, spec, planner_mode="exact", world="kinematic")
+            trial = q.start_trial(s, p, spec, planner_mode="exact", world="kinematic",
+                                  node_id=f"node-{spec.index % 2}")  # two nodes took turns
             q.log_event(s, p, "connect", "ws open", trial=trial)
             tid = trial.id
         result, ticks = run_scripted(protocol, spec)
@@ -149,6 +150,7 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                                                                           res.robot.merge_time_s)
         assert (row["human_reward"], row["robot_reward"]) == (res.human.reward, res.robot.reward)
         assert row["n_ticks"] == len(w["ticks"])
+        assert row["node_id"] == f"node-{w['spec'].index % 2}"
         assert row["started_at"] <= row["ended_at"]
         assert (row["q1_value"], row["q2_value"]) == (ans["q1"], ans["q2"])
         assert (row["q1"], row["q2"]) == (_label(protocol, 0, ans["q1"]), _label(protocol, 1, ans["q2"]))
@@ -180,6 +182,7 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                 "planner_nodes": planner.get("nodes"), "safety_override": planner.get("safety_override"),
                 "safety_rejected": planner.get("safety_rejected") or None,
                 "planner_replayable": planner.get("replayable"),
+                "planner_tiebreak_state": planner.get("tiebreak_state"),
                 "estimate_mean": planner.get("estimate_mean"),
                 "estimate": None if planner.get("estimate") is None else json.dumps(planner["estimate"]),
                 "estimate_updated": planner.get("estimate_updated"), "estimator_ms": planner.get("estimator_ms"),
