@@ -11,12 +11,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import json
-import os
-import re
-import signal
 import sqlite3
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -32,8 +27,8 @@ from server.db import Database, queries
 from server.db.export import export
 from server.db.models import Participant
 from study_protocol.schema import Protocol
-from tests.integration.live_server import free_port, join_and_reach_trial
-from tests.procs import session_workers
+from tests.integration.live_server import join_and_reach_trial
+from tests.procs import ServeProcess
 
 # ticks of a trial are on disk at most ~1 s after they happen: 5 ticks, plus slack for a loaded machine
 TICKS_SLACK = 8
@@ -47,16 +42,17 @@ def record(fault: str, backend: str, *, survived: bool, answers_acked: int = 0, 
                     "ticks_expected": ticks_expected, "ticks_lost": ticks_lost, **extra})
 
 
-class FaultServer:
+class FaultServer(ServeProcess):
+    """The server on a study of `protocol` (created on `db_url`, migrated first); `start` (again after
+    a kill) on a new port."""
+
     def __init__(self, tmp: Path, db_url: str, protocol: Protocol, *, pool_size: int = 1,
                  env: dict | None = None, seed: int = 7):
-        self.tmp, self.db_url, self.pool_size = tmp, db_url, pool_size
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        env = dict(env or {})
         if db_url.startswith("postgresql"):  # a shared database: serve refuses to start without the key
-            self.env.setdefault("MERGE_STUDY_SECRET_KEY", "fault-tests-" + "k" * 32)
-        self.proc: subprocess.Popen | None = None
-        self.output: list[str] = []
-        self.children: set[int] = set()  # every worker pid seen, killed at the end if still alive
+            env.setdefault("MERGE_STUDY_SECRET_KEY", "fault-tests-" + "k" * 32)
+        super().__init__(tmp, db_url, pool_size=pool_size, env=env)
+        self.tmp = tmp
         db = Database(db_url)
         db.upgrade()
         with db.session() as s:
@@ -68,72 +64,8 @@ class FaultServer:
         return "postgresql" if self.db_url.startswith("postgresql") else "sqlite"
 
     def start(self, timeout_s: float = 60.0) -> FaultServer:
-        self.port = free_port()
-        self.base, self.ws_base = f"http://127.0.0.1:{self.port}", f"ws://127.0.0.1:{self.port}"
-        self.output = []
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server", "serve", "--port", str(self.port), "--db", self.db_url,
-             "--pool-size", str(self.pool_size), "--world", "sumo", "--log-level", "warning"],
-            cwd=self.tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env)
-        out, proc = self.output, self.proc
-        threading.Thread(target=lambda: [out.append(line) for line in proc.stdout], daemon=True).start()
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError("server exited:\n" + "".join(self.output))
-            found = re.search(r"Participant link: \S+(/join/\S+)", "".join(self.output))
-            if found:
-                self.study_link = found.group(1)
-                try:
-                    if httpx.get(self.base + "/healthz", timeout=2).status_code == 200:
-                        return self
-                except httpx.HTTPError:
-                    pass
-            time.sleep(0.1)
-        self.proc.kill()
-        raise RuntimeError("server did not start:\n" + "".join(self.output))
-
-    def workers(self) -> list[int]:
-        """Pids of the server's session worker processes (tests/procs.py); the fork server is
-        remembered with them (`alive_children`): it must not outlive the server either."""
-        pids, fork_servers = session_workers(self.proc.pid)
-        self.children.update(pids, fork_servers)
-        return pids
-
-    def kill(self) -> None:
-        self.workers()
-        self.proc.kill()
-        self.proc.wait(10)
-
-    def terminate(self, timeout_s: float = 30.0) -> int:
-        self.workers()
-        self.proc.terminate()
-        return self.proc.wait(timeout_s)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.workers()
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        for pid in self.children:  # orphans of a killed server: they should be gone already
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-
-    def alive_children(self) -> list[int]:
-        alive = []
-        for pid in self.children:
-            try:
-                state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
-            except OSError:
-                continue
-            if state != "Z":
-                alive.append(pid)
-        return alive
+        self.launch(new_port=True).wait_ready(timeout_s)
+        return self
 
     def participant(self) -> tuple[httpx.Client, str]:
         client = httpx.Client(timeout=60)

@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import re
-import socket
 import subprocess
-import sys
-import threading
-import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,12 +12,7 @@ import httpx
 from server.db import Database, queries
 from study_protocol import load_protocol
 from study_protocol.schema import Protocol
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.procs import ServeProcess
 
 
 def quick_protocol(*, countdown_s: int = 1, grace_period_s: float = 60.0, trials: int | None = None,
@@ -72,41 +61,12 @@ def live_server(tmp_path: Path, *, protocol: Protocol | None = None, pool_size: 
         with db.session() as s:
             queries.create_study(s, protocol, seed=seed, status="open")
         db.dispose()
-    port = free_port()
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "server", "serve", "--port", str(port), "--db", db_url,
-         "--pool-size", str(pool_size), "--world", world, "--log-level", "warning"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    output: list[str] = []
-    threading.Thread(target=lambda: [output.append(line) for line in proc.stdout], daemon=True).start()
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + timeout_s
-    link = None
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError("server exited:\n" + "".join(output))
-        found = re.search(r"Participant link: \S+(/join/\S+)", "".join(output))
-        if found:
-            link = found.group(1)
-            try:
-                if httpx.get(base + "/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-        time.sleep(0.1)
-    else:
-        proc.kill()
-        raise RuntimeError("server did not start:\n" + "".join(output))
-    server = LiveServer(base, f"ws://127.0.0.1:{port}", db_url, link, proc, output)
+    sp = ServeProcess(tmp_path, db_url, pool_size=pool_size, world=world).launch()
     try:
-        yield server
+        sp.wait_ready(timeout_s)
+        yield LiveServer(sp.base, sp.ws_base, db_url, sp.study_link, sp.proc, sp.output)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        sp.stop()
 
 
 def join_and_reach_trial(server: LiveServer, client: httpx.Client, query: str = "") -> str:

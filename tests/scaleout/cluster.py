@@ -11,17 +11,13 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import signal
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import httpx
 
-from tests.integration.live_server import free_port
-from tests.procs import session_workers
+from tests.procs import ServeProcess, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 SITE_CONF = REPO / "deploy" / "nginx" / "merge-study.conf"
@@ -102,81 +98,34 @@ http {{
                 self.proc.wait(5)
 
 
-class Node:
-    """One `merge-study serve` node of the cluster."""
+class Node(ServeProcess):
+    """One `merge-study serve` node of the cluster: its port stays the same when it starts again (the
+    proxy's configuration names it)."""
 
     def __init__(self, folder: Path, db_url: str, node_id: str, *, pool_size: int = 2, world: str = "sumo"):
-        self.folder, self.db_url, self.node_id, self.pool_size, self.world = folder, db_url, node_id, pool_size, world
-        self.port = free_port()
-        self.base, self.ws_base = f"http://127.0.0.1:{self.port}", f"ws://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen | None = None
-        self.output: list[str] = []
-        self.children: set[int] = set()
         folder.mkdir(parents=True, exist_ok=True)
+        super().__init__(folder, db_url, pool_size=pool_size, world=world,
+                         args=("--forwarded-allow-ips", "127.0.0.1"),
+                         env={"MERGE_STUDY_SECRET_KEY": SECRET_KEY, "MERGE_STUDY_NODE_ID": node_id,
+                              "MERGE_STUDY_HEARTBEAT_S": str(HEARTBEAT_S), "MERGE_STUDY_NODE_EXPIRY_S": str(EXPIRY_S)})
+        self.folder, self.node_id = folder, node_id
 
     def start(self, timeout_s: float = 90.0) -> Node:
         return self.launch().wait_ready(timeout_s)
 
-    def launch(self) -> Node:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "MERGE_STUDY_SECRET_KEY": SECRET_KEY,
-               "MERGE_STUDY_NODE_ID": self.node_id, "MERGE_STUDY_HEARTBEAT_S": str(HEARTBEAT_S),
-               "MERGE_STUDY_NODE_EXPIRY_S": str(EXPIRY_S)}
-        self.output = []
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server", "serve", "--port", str(self.port), "--db", self.db_url,
-             "--pool-size", str(self.pool_size), "--world", self.world, "--log-level", "warning",
-             "--forwarded-allow-ips", "127.0.0.1"],
-            cwd=self.folder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        out, proc = self.output, self.proc
-        threading.Thread(target=lambda: [out.append(line) for line in proc.stdout], daemon=True).start()
-        return self
-
     def wait_ready(self, timeout_s: float = 90.0) -> Node:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"node {self.node_id} exited:\n" + "".join(self.output))
-            try:
-                if httpx.get(self.base + "/healthz", timeout=2).json().get("node_id") == self.node_id:
-                    self.workers()
-                    return self
-            except (httpx.HTTPError, ValueError):
-                pass
-            time.sleep(0.1)
-        self.proc.kill()
-        raise RuntimeError(f"node {self.node_id} did not start:\n" + "".join(self.output))
-
-    def workers(self) -> list[int]:
-        """Pids of the node's session worker processes (tests/procs.py); its fork server is
-        remembered with them, so that `kill_machine` leaves nothing of the node running."""
-        pids, fork_servers = session_workers(self.proc.pid)
-        self.children.update(pids, fork_servers)
-        return pids
+        try:
+            super().wait_ready(timeout_s, node_id=self.node_id)
+        except RuntimeError as e:
+            raise RuntimeError(f"node {self.node_id}: {e}") from None
+        return self
 
     def kill_machine(self) -> None:
         """SIGKILL the node and its session workers at once: nothing of it stores anything any more."""
-        pids = self.workers()
-        self.proc.kill()
-        for pid in pids:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        self.proc.wait(10)
+        self.kill(workers_too=True)
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.workers()
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        for pid in self.children:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        super().stop(wait_s=20)
 
 
 class Cluster:

@@ -4,12 +4,7 @@ helpers to log in and to read what is stored."""
 from __future__ import annotations
 
 import hashlib
-import os
-import re
 import subprocess
-import sys
-import threading
-import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +16,7 @@ from server.auth import hash_password
 from server.db import Database, queries
 from study_protocol.schema import Protocol
 from tests.browser.conftest import browser  # noqa: F401  (the headless Chromium fixture)
-from tests.integration.live_server import free_port
+from tests.procs import ServeProcess
 
 USERNAME, PASSWORD = "erin", "a long enough password"
 
@@ -58,40 +53,13 @@ def serve(tmp_path: Path, *args: str, protocol: Protocol | None = None, env: dic
             queries.create_study(s, protocol, seed=5, status="open")
         queries.create_admin(s, USERNAME, hash_password(PASSWORD))
     db.dispose()
-    port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "server", "serve", "--port", str(port), "--db", db_url, "--pool-size",
-         str(pool_size), "--world", "kinematic", "--log-level", "info", *args],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1", "MERGE_STUDY_SECRET_KEY": "security-tests", **(env or {})})
-    output: list[str] = []
-    threading.Thread(target=lambda: [output.append(line) for line in proc.stdout], daemon=True).start()
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError("server exited:\n" + "".join(output))
-        found = re.search(r"Participant link: \S+(/join/\S+)", "".join(output))
-        if found:
-            try:
-                if httpx.get(base + "/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError("server did not start:\n" + "".join(output))
-        time.sleep(0.1)
-    server = Server(base, f"ws://127.0.0.1:{port}", db_url, found.group(1), proc, output)
+    sp = ServeProcess(tmp_path, db_url, pool_size=pool_size, world="kinematic", log_level="info", args=args,
+                         env={"MERGE_STUDY_SECRET_KEY": "security-tests", **(env or {})}).launch()
     try:
-        yield server
+        sp.wait_ready(timeout_s)
+        yield Server(sp.base, sp.ws_base, db_url, sp.study_link, sp.proc, sp.output)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        sp.stop()
 
 
 def stored_rows(db_url: str, skip: frozenset[tuple[str, str]] = frozenset()) -> dict[str, list[str]]:
