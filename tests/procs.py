@@ -120,7 +120,6 @@ class ServeProcess:
                     r = httpx.get(self.base + "/healthz", timeout=2)
                     if r.status_code == 200 and (node_id is None or r.json().get("node_id") == node_id):
                         self.study_link = found and found.group(1)
-                        self.workers()
                         return self
                 except (httpx.HTTPError, ValueError):
                     pass

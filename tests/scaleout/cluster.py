@@ -118,6 +118,7 @@ class Node(ServeProcess):
             super().wait_ready(timeout_s, node_id=self.node_id)
         except RuntimeError as e:
             raise RuntimeError(f"node {self.node_id}: {e}") from None
+        self.workers()  # its fork server known from the start: `kill_machine` leaves nothing running
         return self
 
     def kill_machine(self) -> None:
