@@ -269,6 +269,28 @@ def test_the_trial_table_filters(pilot):
         assert r.status_code == 422 and r.json()["detail"]["code"] == "invalid", bad
 
 
+def test_the_alpha_filter_keeps_fixed_and_adaptive_robots_apart(pilot):
+    """An adaptive robot stores the alpha it started at: the alpha filter alone is the fixed-alpha
+    condition, `adaptive_rule` the adaptive one (with alpha: those that started at it)."""
+    app, csrf, st, tokens, aborted_id = pilot
+    url = f"/api/admin/studies/{st['id']}/trials"
+    rows = app.client.get(url + "?participant=p-001").json()["rows"]
+    fixed, adaptive = rows[1], rows[2]
+    with app.db.session() as s:  # the third trial as an adaptive robot that started at the second's alpha
+        t = s.get(Trial, adaptive["trial_id"])
+        t.adaptive_rule, t.alpha = "complement", fixed["alpha"]
+    at = app.client.get(url + f"?alpha={fixed['alpha']}").json()["rows"]
+    assert fixed["trial_id"] in [t["trial_id"] for t in at]
+    assert adaptive["trial_id"] not in [t["trial_id"] for t in at] and all(t["adaptive_rule"] is None for t in at)
+    rule = app.client.get(url + "?adaptive_rule=complement").json()
+    assert [t["trial_id"] for t in rule["rows"]] == [adaptive["trial_id"]] and rule["total"] == 1
+    both = app.client.get(url + f"?adaptive_rule=complement&alpha={fixed['alpha']}").json()
+    assert [t["trial_id"] for t in both["rows"]] == [adaptive["trial_id"]]
+    assert app.client.get(url + "?adaptive_rule=match").json()["total"] == 0
+    r = app.client.get(url + "?adaptive_rule=sometimes")
+    assert r.status_code == 422 and r.json()["detail"]["code"] == "invalid"
+
+
 def test_a_trial_replays_from_its_ticks_with_its_answers(pilot):
     app, csrf, st, tokens, aborted_id = pilot
     rows = app.client.get(f"/api/admin/studies/{st['id']}/trials?participant=p-001").json()["rows"]

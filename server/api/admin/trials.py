@@ -57,7 +57,10 @@ def list_trials(
     outcome: Literal["completed", "collision", "timeout", "aborted", "running"] | None = None,
     practice: Literal["all", "exclude", "only"] = "all",
     road_length_m: float | None = Query(None, ge=0, le=1e6),
-    alpha: float | None = Query(None, ge=0, le=1),
+    alpha: float | None = Query(None, ge=0, le=1, description="the robot's alpha: fixed-alpha trials only, unless "
+                                "adaptive_rule is given too (then the adaptive trials that started at it)"),
+    adaptive_rule: Literal["complement", "match", "fixed"] | None = Query(
+        None, description="adaptive trials of this rule only (their alpha is the robot's at the start)"),
     answered: bool | None = None,
     simulated: bool | None = None,
     limit: int = Query(200, ge=1, le=2000),
@@ -81,6 +84,10 @@ def list_trials(
             where.append(Trial.practice.is_(practice == "only"))
         if road_length_m is not None:
             where.append(Trial.road_length_m == road_length_m)
+        if adaptive_rule is not None:
+            where.append(Trial.adaptive_rule == adaptive_rule)
+        elif alpha is not None:  # a fixed alpha: an adaptive robot that started at it is another condition
+            where.append(Trial.adaptive_rule.is_(None))
         if alpha is not None:
             where.append(func.abs(Trial.alpha - alpha) < 1e-9)
         if answered is not None:

@@ -5,6 +5,16 @@ import { badge, errorBox, fill, h, num, outcomeBadge, shortId, table, th, when, 
 
 const PAGE = 200;
 
+// An adaptive condition level in the α filter, e.g. "adaptive:complement" or "adaptive:fixed:0.5"
+// (sent as adaptive_rule and, for the fixed rule, alpha); shown as study_protocol's Adaptive.label.
+function adaptiveValue(rule, alpha) {
+  return `adaptive:${rule}` + (alpha != null && alpha !== "" && rule === "fixed" ? `:${alpha}` : "");
+}
+
+function adaptiveLabel(rule, alpha) {
+  return `adaptive-${rule}` + (alpha != null && alpha !== "" && rule === "fixed" ? `-${alpha}` : "");
+}
+
 function select(id, label, options, value) {
   return h(
     "label",
@@ -26,7 +36,9 @@ export async function render(root, [id], ctx) {
     select("outcome", "Outcome", [["", "any"], ["completed", "completed"], ["collision", "collision"], ["timeout", "timeout"], ["aborted", "aborted"], ["running", "running"]], params.get("outcome") ?? ""),
     select("practice", "Practice", [["all", "included"], ["exclude", "excluded"], ["only", "only practice"]], params.get("practice") ?? "all"),
     select("road_length_m", "Road", [["", "any"], ...c.road_lengths_m.map((r) => [String(r), `${r} m`])], params.get("road_length_m") ?? ""),
-    select("alpha", "α", [["", "any"], ...c.alphas.map((a) => [String(a), String(a)])], params.get("alpha") ?? ""),
+    select("alpha", "α", [["", "any"], ...c.alphas.map((a) => [String(a), String(a)]),
+      ...(c.adaptive ?? []).map((ad) => [adaptiveValue(ad.rule, ad.alpha), adaptiveLabel(ad.rule, ad.alpha)])],
+    params.get("adaptive_rule") ? adaptiveValue(params.get("adaptive_rule"), params.get("alpha")) : params.get("alpha") ?? ""),
     select("answered", "Answered", [["", "any"], ["true", "yes"], ["false", "no"]], params.get("answered") ?? ""),
     select("simulated", "Participants", [["", "all"], ["false", "people"], ["true", "bots"]], params.get("simulated") ?? ""),
     h("button", { type: "submit", class: "btn btn-primary" }, "Filter"),
@@ -41,6 +53,14 @@ export async function render(root, [id], ctx) {
     const out = new URLSearchParams();
     for (const el of form.elements) {
       if (el.name && el.value && !(el.name === "practice" && el.value === "all")) out.set(el.name, el.value.trim());
+    }
+    const alpha = out.get("alpha") ?? "";
+    if (alpha.startsWith("adaptive:")) {
+      // an adaptive level: its rule (and the fixed rule's alpha), not a fixed alpha
+      const [, rule, value] = alpha.split(":");
+      out.delete("alpha");
+      out.set("adaptive_rule", rule);
+      if (value) out.set("alpha", value);
     }
     return out;
   }
@@ -68,7 +88,8 @@ export async function render(root, [id], ctx) {
         h("td", {}, t.label ?? "–"),
         h("td", { class: "num" }, String(t.index), t.practice ? [" ", badge("practice")] : null),
         h("td", { class: "num" }, `${t.road_length_m}`),
-        h("td", { class: "num" }, `${t.alpha}`),
+        h("td", { class: "num" }, t.adaptive_rule ? h("span", { title: `adaptive; α ${t.alpha} at the start` },
+          adaptiveLabel(t.adaptive_rule, t.adaptive_rule === "fixed" ? t.alpha : null)) : `${t.alpha}`),
         h("td", { dataset: { cause: t.collision_cause ?? "" } }, outcomeBadge(t.outcome),
           t.collision_cause ? [" ", h("span", { class: "sub", title: "who caused the collision" }, `by ${t.collision_cause}`)] : null),
         h("td", {}, `${yesNo(t.human_success)} / ${yesNo(t.robot_success)}`),
