@@ -56,6 +56,7 @@ class LiveTrial:
     ws: WebSocket | None = None
     state: str = "countdown"  # countdown / running / paused / ended
     last_frame: dict | None = None
+    last_estimate: dict | None = None  # the spectators' estimate of the last frame (never the participant's)
     started_at: float = field(default_factory=time.time)
     lateness_ms: deque = field(default_factory=lambda: deque(maxlen=50))
     spectators: set = field(default_factory=set)
@@ -79,6 +80,19 @@ class LiveTrial:
             "robot": {"colour": s.robot_colour, "goal_lane": s.robot_goal},
             "tick_s": p.dynamics.dt_s, "view": s.view,
         }
+
+    def spectator_catch_up(self) -> list[dict]:
+        """What a spectator who starts watching gets first: the hello, the last frame with its
+        estimate (as the spectators got it) and, in a pause, the pause."""
+        out = [self.hello(resumed=False)]
+        if self.last_frame is not None:
+            frame = {"type": "frame", **self.last_frame}
+            if self.last_estimate is not None:
+                frame["estimate"] = self.last_estimate
+            out.append(frame)
+        if self.state == "paused":
+            out.append({"type": "paused", "reason": "connection lost", "grace_s": self.protocol.trial.grace_period_s})
+        return out
 
 
 class TickTiming:
@@ -290,7 +304,7 @@ class SessionManager:
         while True:
             msg = await lt.queue.get()
             if isinstance(msg, m.Frame):
-                lt.last_frame = msg.data
+                lt.last_frame, lt.last_estimate = msg.data, msg.estimate
                 lt.lateness_ms.append(msg.lateness_ms)
                 if msg.data["tick"] > 0:
                     self.timing.add(msg.lateness_ms, lt.protocol.dynamics.dt_s)
@@ -383,12 +397,7 @@ class SessionManager:
         lt.remote_watchers[node] = lapse
         if sid is None:  # a renewal (or a watch of a spectator whose node was forgotten: it gets what comes)
             return
-        first = [lt.hello(resumed=False)]
-        if lt.last_frame is not None:
-            first.append({"type": "frame", **lt.last_frame})
-        if lt.state == "paused":
-            first.append({"type": "paused", "reason": "connection lost", "grace_s": lt.protocol.trial.grace_period_s})
-        for msg in first:
+        for msg in lt.spectator_catch_up():
             await self.bus.send(node, {"kind": "msg", "pid": public_id, "msg": msg, "to": sid})
 
     def subscribe(self, public_id: str) -> asyncio.Queue:

@@ -205,11 +205,8 @@ async def spectate(ws: WebSocket, public_id: str) -> None:
     if lt is None or lt.state == "ended":
         await ws.send_json({"type": "error", "code": "not_live", "message": "this participant is not driving now"})
         return await ws.close(CLOSE_NOT_LIVE, "not driving now")
-    await ws.send_json(lt.hello(resumed=False))
-    if lt.last_frame is not None:
-        await ws.send_json({"type": "frame", **lt.last_frame})
-    if lt.state == "paused":
-        await ws.send_json({"type": "paused", "reason": "connection lost", "grace_s": lt.protocol.trial.grace_period_s})
+    for msg in lt.spectator_catch_up():
+        await ws.send_json(msg)
     if lt.state == "ended" or ws.app.state.sessions.live.get(lt.participant_id) is not lt:
         return await ws.close(1000, "trial over")
     lt.spectators.add(ws)  # no await since the check above: the manager's end of trial will close us
