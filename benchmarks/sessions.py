@@ -45,10 +45,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.integration.live_server import live_server, quick_protocol  # noqa: E402
 
 MB = 2**20
-TOGGLE_UP = False  # --keys toggle: hold Up every other 2 s (an active participant, whose drives may collide)
 
 
-async def one_session(base: str, ws_base: str, link: str, index: int, stats: dict) -> str:
+async def one_session(base: str, ws_base: str, link: str, index: int, stats: dict, toggle_up: bool = False) -> str:
+    """One participant; `toggle_up`: holds Up every other 2 s (an active participant, whose drive may
+    collide), else holds no key (a passive one)."""
     t_join = time.monotonic()
     async with httpx.AsyncClient(base_url=base, timeout=60) as c:
         r = await c.get(link + f"?label=bench{index}", follow_redirects=False)
@@ -76,7 +77,7 @@ async def one_session(base: str, ws_base: str, link: str, index: int, stats: dic
                         last_tick = msg["tick"]
                         if msg["tick"] % 10 == 3:  # a keys message every 2 s (the path a page's key change
                             seq += 1  # takes); holding nothing, so the drive is a passive participant's
-                            await ws.send(json.dumps({"type": "keys", "up": TOGGLE_UP and seq % 2 == 1,
+                            await ws.send(json.dumps({"type": "keys", "up": toggle_up and seq % 2 == 1,
                                                       "seq": seq}))
                     elif msg["type"] == "trial_end":
                         return msg["outcome"]
@@ -172,7 +173,7 @@ def _env(start_method: str) -> None:
 
 
 def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_rate: float = 10.0,
-        road_m: float = 400.0) -> dict:
+        road_m: float = 400.0, toggle_up: bool = False) -> dict:
     """N participants arriving at `arrival_rate` per second, each driving one trial of `road_m`; the
     headline lateness is the steady window while all N drive at once (from the last arrival's first
     frame to the first drive's end), the `run_*` figures cover the whole run, arrivals included."""
@@ -200,7 +201,8 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
             async def main():
                 tasks = []
                 for i in range(n):
-                    tasks.append(asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, stats)))
+                    tasks.append(asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, stats,
+                                                                 toggle_up)))
                     await asyncio.sleep(1.0 / arrival_rate)
                 while len(stats["driving"]) < n and not any(t.done() for t in tasks):
                     await asyncio.sleep(0.1)
@@ -256,7 +258,7 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
 
 
 def run_burst(running: int, joining: int, within_s: float, world: str, start_method: str,
-              pool_size: int = 2, road_m: float = 400.0) -> dict:
+              pool_size: int = 2, road_m: float = 400.0, toggle_up: bool = False) -> dict:
     _env(start_method)
     with tempfile.TemporaryDirectory() as tmp:
         protocol = bench_protocol(road_m, 3)
@@ -268,7 +270,7 @@ def run_burst(running: int, joining: int, within_s: float, world: str, start_met
             window: dict = {}
 
             async def main():
-                tasks = [asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, first))
+                tasks = [asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, first, toggle_up))
                          for i in range(running)]
                 while len(first["driving"]) < running:  # all of them driving
                     await asyncio.sleep(0.2)
@@ -277,7 +279,7 @@ def run_burst(running: int, joining: int, within_s: float, world: str, start_met
                 window["cpu0"], window["t0"] = cpu_seconds(server), time.monotonic()
                 for j in range(joining):
                     tasks.append(asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link,
-                                                                 running + j, burst)))
+                                                                 running + j, burst, toggle_up)))
                     await asyncio.sleep(within_s / joining)
                 # the burst lasts until the last arrival drives (or the first drives end)
                 while len(burst["driving"]) < joining and not all(t.done() for t in tasks[:running]):
@@ -322,8 +324,7 @@ def main() -> None:
     ap.add_argument("--burst", type=float, nargs=3, metavar=("RUNNING", "JOINING", "WITHIN_S"))
     ap.add_argument("--json", type=Path, help="write every row as JSON here too")
     args = ap.parse_args()
-    global TOGGLE_UP
-    TOGGLE_UP = args.keys == "toggle"
+    toggle_up = args.keys == "toggle"
     if not args.sessions and not args.burst:
         args.sessions = [5, 10, 20]
     load = os.getloadavg()
@@ -332,7 +333,7 @@ def main() -> None:
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     rows, bursts = [], []
     for n in args.sessions:
-        rows.append(run(n, args.world, args.pool_size, args.start_method, args.arrival_rate, args.road))
+        rows.append(run(n, args.world, args.pool_size, args.start_method, args.arrival_rate, args.road, toggle_up))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     if rows:
         cols = ["sessions", "steady_s", "ticks", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms",
@@ -355,7 +356,7 @@ def main() -> None:
     if args.burst:
         running, joining, within = args.burst
         bursts.append(run_burst(int(running), int(joining), within, args.world, args.start_method,
-                                road_m=args.road))
+                                road_m=args.road, toggle_up=toggle_up))
         b = bursts[-1]
         print("\nburst: " + ", ".join(f"{k} {_fmt(v)}" for k, v in b.items()))
     if args.json:

@@ -37,10 +37,19 @@ def completed_count(s: Session, study: Study) -> int:
                                                               counts_as_completed())) or 0
 
 
+def quota_state(s: Session, study: Study, protocol=None) -> tuple[int, int | None, bool]:
+    """(completed participants as the quota counts them, the protocol's quota
+    `recruitment.max_completed` (None: none), whether it is reached)."""
+    quota = (protocol or queries.get_protocol(study)).recruitment.max_completed
+    completed = completed_count(s, study)
+    return completed, quota, quota is not None and completed >= quota
+
+
 def study_full(s: Session, study: Study) -> bool:
-    """The protocol's quota (`recruitment.max_completed`) is reached: no new participant is admitted."""
-    quota = queries.get_protocol(study).recruitment.max_completed
-    return quota is not None and completed_count(s, study) >= quota
+    """The protocol's quota is reached: no new participant is admitted (nothing is counted when the
+    protocol has no quota: this runs on every new join)."""
+    protocol = queries.get_protocol(study)
+    return protocol.recruitment.max_completed is not None and quota_state(s, study, protocol)[2]
 
 
 def in_data() -> object:

@@ -81,15 +81,16 @@ class LiveTrial:
             "tick_s": p.dynamics.dt_s, "view": s.view,
         }
 
+    def spectators_only(self) -> dict | None:
+        """What the spectators' copy of the last frame adds to the participant's (its estimate)."""
+        return None if self.last_estimate is None else {"estimate": self.last_estimate}
+
     def spectator_catch_up(self) -> list[dict]:
-        """What a spectator who starts watching gets first: the hello, the last frame with its
-        estimate (as the spectators got it) and, in a pause, the pause."""
+        """What a spectator who starts watching gets first: the hello, the last frame as the
+        spectators got it (with its estimate) and, in a pause, the pause."""
         out = [self.hello(resumed=False)]
         if self.last_frame is not None:
-            frame = {"type": "frame", **self.last_frame}
-            if self.last_estimate is not None:
-                frame["estimate"] = self.last_estimate
-            out.append(frame)
+            out.append({"type": "frame", **self.last_frame, **(self.spectators_only() or {})})
         if self.state == "paused":
             out.append({"type": "paused", "reason": "connection lost", "grace_s": self.protocol.trial.grace_period_s})
         return out
@@ -233,8 +234,8 @@ class SessionManager:
                     lt.grace_task.cancel()
                     lt.grace_task = None
                 await self._send(lt, lt.hello(resumed=True))
-                if lt.last_frame is not None:
-                    await self._send(lt, {"type": "frame", **lt.last_frame})
+                if lt.last_frame is not None:  # the spectators' copy keeps its estimate, as in _pump
+                    await self._send(lt, {"type": "frame", **lt.last_frame}, spectators_only=lt.spectators_only())
                 if lt.state == "paused":
                     await self._send(lt, {"type": "paused", "reason": "connection lost",
                                           "grace_s": lt.protocol.trial.grace_period_s})
@@ -310,8 +311,7 @@ class SessionManager:
                     self.timing.add(msg.lateness_ms, lt.protocol.dynamics.dt_s)
                 if msg.data["tick"] > 0 and lt.state == "countdown":
                     lt.state = "running"
-                await self._send(lt, {"type": "frame", **msg.data},
-                                 spectators_only=None if msg.estimate is None else {"estimate": msg.estimate})
+                await self._send(lt, {"type": "frame", **msg.data}, spectators_only=lt.spectators_only())
             elif isinstance(msg, m.Countdown):
                 await self._send(lt, {"type": "countdown", "seconds": msg.seconds})
             elif isinstance(msg, m.TrialEnded):

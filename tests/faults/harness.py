@@ -52,7 +52,6 @@ class FaultServer(ServeProcess):
         if db_url.startswith("postgresql"):  # a shared database: serve refuses to start without the key
             env.setdefault("MERGE_STUDY_SECRET_KEY", "fault-tests-" + "k" * 32)
         super().__init__(tmp, db_url, pool_size=pool_size, env=env)
-        self.tmp = tmp
         db = Database(db_url)
         db.upgrade()
         with db.session() as s:

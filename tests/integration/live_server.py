@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -38,14 +37,12 @@ def quick_protocol(*, countdown_s: int = 1, grace_period_s: float = 60.0, trials
     return p.model_copy(update={"trial": trial, "schedule": sched})
 
 
-@dataclass
-class LiveServer:
-    base: str
-    ws_base: str
-    db_url: str
-    study_link: str
-    process: subprocess.Popen
-    output: list[str] = field(default_factory=list)
+class LiveServer(ServeProcess):
+    """The running server: its addresses, `study_link`, `process` and `output` (tests/procs.py)."""
+
+    @property
+    def process(self) -> subprocess.Popen:
+        return self.proc
 
     def db(self) -> Database:
         return Database(self.db_url)
@@ -61,12 +58,11 @@ def live_server(tmp_path: Path, *, protocol: Protocol | None = None, pool_size: 
         with db.session() as s:
             queries.create_study(s, protocol, seed=seed, status="open")
         db.dispose()
-    sp = ServeProcess(tmp_path, db_url, pool_size=pool_size, world=world).launch()
+    server = LiveServer(tmp_path, db_url, pool_size=pool_size, world=world).launch()
     try:
-        sp.wait_ready(timeout_s)
-        yield LiveServer(sp.base, sp.ws_base, db_url, sp.study_link, sp.proc, sp.output)
+        yield server.wait_ready(timeout_s)
     finally:
-        sp.stop()
+        server.stop()
 
 
 def join_and_reach_trial(server: LiveServer, client: httpx.Client, query: str = "") -> str:

@@ -108,7 +108,7 @@ class Node(ServeProcess):
                          args=("--forwarded-allow-ips", "127.0.0.1"),
                          env={"MERGE_STUDY_SECRET_KEY": SECRET_KEY, "MERGE_STUDY_NODE_ID": node_id,
                               "MERGE_STUDY_HEARTBEAT_S": str(HEARTBEAT_S), "MERGE_STUDY_NODE_EXPIRY_S": str(EXPIRY_S)})
-        self.folder, self.node_id = folder, node_id
+        self.node_id = node_id
 
     def start(self, timeout_s: float = 90.0) -> Node:
         return self.launch().wait_ready(timeout_s)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import hashlib
 import subprocess
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -21,17 +20,12 @@ from tests.procs import ServeProcess
 USERNAME, PASSWORD = "erin", "a long enough password"
 
 
-@dataclass
-class Server:
-    base: str
-    ws_base: str
-    db_url: str
-    study_link: str
-    process: subprocess.Popen
-    output: list[str] = field(default_factory=list)
+class Server(ServeProcess):
+    """The running server (tests/procs.py: addresses, `study_link`, `output`, `log()`), its admin's login."""
 
-    def log(self) -> str:
-        return "".join(self.output)
+    @property
+    def process(self) -> subprocess.Popen:
+        return self.proc
 
     def login(self, client: httpx.Client) -> str:
         """Log ``client`` in as the admin; returns the CSRF token."""
@@ -53,13 +47,12 @@ def serve(tmp_path: Path, *args: str, protocol: Protocol | None = None, env: dic
             queries.create_study(s, protocol, seed=5, status="open")
         queries.create_admin(s, USERNAME, hash_password(PASSWORD))
     db.dispose()
-    sp = ServeProcess(tmp_path, db_url, pool_size=pool_size, world="kinematic", log_level="info", args=args,
-                         env={"MERGE_STUDY_SECRET_KEY": "security-tests", **(env or {})}).launch()
+    server = Server(tmp_path, db_url, pool_size=pool_size, world="kinematic", log_level="info", args=args,
+                    env={"MERGE_STUDY_SECRET_KEY": "security-tests", **(env or {})}).launch()
     try:
-        sp.wait_ready(timeout_s)
-        yield Server(sp.base, sp.ws_base, db_url, sp.study_link, sp.proc, sp.output)
+        yield server.wait_ready(timeout_s)
     finally:
-        sp.stop()
+        server.stop()
 
 
 def stored_rows(db_url: str, skip: frozenset[tuple[str, str]] = frozenset()) -> dict[str, list[str]]:

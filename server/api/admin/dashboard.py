@@ -159,15 +159,11 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
             p = people[pid]
             exclusions.append(ExclusionRow(kind="trial", public_id=p.public_id, label=p.label, trial_id=tid,
                                            trial_index=index, reason=f"aborted: {reasons[tid]}"))
+        completed, quota, full = rights.quota_state(s, study, protocol)
         return DashboardOut(study=study_out(s, study, request, live_participant_ids(request)),
                             participants=participants, conditions=conditions, balance=_balance(conditions),
                             exclusions=exclusions,
                             screened_out=sum(p.step == flow.SCREENED_OUT for p in people.values()),
-                            quota=_quota(s, study, protocol),
+                            quota=QuotaOut(completed=completed, max_completed=quota, full=full),
                             client_flags=client_flags(s, study, protocol))
 
-
-def _quota(s, study, protocol) -> QuotaOut:
-    """Completed participants against the protocol's quota (counted once; `rights.study_full`'s rule)."""
-    completed, quota = rights.completed_count(s, study), protocol.recruitment.max_completed
-    return QuotaOut(completed=completed, max_completed=quota, full=quota is not None and completed >= quota)

@@ -5,14 +5,12 @@ import { badge, errorBox, fill, h, num, outcomeBadge, shortId, table, th, when, 
 
 const PAGE = 200;
 
-// An adaptive condition level in the α filter, e.g. "adaptive:complement" or "adaptive:fixed:0.5"
-// (sent as adaptive_rule and, for the fixed rule, alpha); shown as study_protocol's Adaptive.label.
-function adaptiveValue(rule, alpha) {
-  return `adaptive:${rule}` + (alpha != null && alpha !== "" && rule === "fixed" ? `:${alpha}` : "");
-}
-
-function adaptiveLabel(rule, alpha) {
-  return `adaptive-${rule}` + (alpha != null && alpha !== "" && rule === "fixed" ? `-${alpha}` : "");
+// An adaptive condition level: its value in the α filter, e.g. "adaptive:complement" or
+// "adaptive:fixed:0.5" (sent as adaptive_rule and, for the fixed rule, alpha), and its name, as
+// study_protocol's Adaptive.label gives it ("adaptive-complement", "adaptive-fixed-0.5").
+function adaptiveLevel(rule, alpha) {
+  const own = rule === "fixed" && alpha != null && alpha !== "" ? String(alpha) : null;
+  return { value: ["adaptive", rule, own].filter(Boolean).join(":"), label: ["adaptive", rule, own].filter(Boolean).join("-") };
 }
 
 function select(id, label, options, value) {
@@ -37,8 +35,8 @@ export async function render(root, [id], ctx) {
     select("practice", "Practice", [["all", "included"], ["exclude", "excluded"], ["only", "only practice"]], params.get("practice") ?? "all"),
     select("road_length_m", "Road", [["", "any"], ...c.road_lengths_m.map((r) => [String(r), `${r} m`])], params.get("road_length_m") ?? ""),
     select("alpha", "α", [["", "any"], ...c.alphas.map((a) => [String(a), String(a)]),
-      ...(c.adaptive ?? []).map((ad) => [adaptiveValue(ad.rule, ad.alpha), adaptiveLabel(ad.rule, ad.alpha)])],
-    params.get("adaptive_rule") ? adaptiveValue(params.get("adaptive_rule"), params.get("alpha")) : params.get("alpha") ?? ""),
+      ...(c.adaptive ?? []).map((ad) => adaptiveLevel(ad.rule, ad.alpha)).map((l) => [l.value, l.label])],
+    params.get("adaptive_rule") ? adaptiveLevel(params.get("adaptive_rule"), params.get("alpha")).value : params.get("alpha") ?? ""),
     select("answered", "Answered", [["", "any"], ["true", "yes"], ["false", "no"]], params.get("answered") ?? ""),
     select("simulated", "Participants", [["", "all"], ["false", "people"], ["true", "bots"]], params.get("simulated") ?? ""),
     h("button", { type: "submit", class: "btn btn-primary" }, "Filter"),
@@ -89,7 +87,7 @@ export async function render(root, [id], ctx) {
         h("td", { class: "num" }, String(t.index), t.practice ? [" ", badge("practice")] : null),
         h("td", { class: "num" }, `${t.road_length_m}`),
         h("td", { class: "num" }, t.adaptive_rule ? h("span", { title: `adaptive; α ${t.alpha} at the start` },
-          adaptiveLabel(t.adaptive_rule, t.adaptive_rule === "fixed" ? t.alpha : null)) : `${t.alpha}`),
+          adaptiveLevel(t.adaptive_rule, t.alpha).label) : `${t.alpha}`),
         h("td", { dataset: { cause: t.collision_cause ?? "" } }, outcomeBadge(t.outcome),
           t.collision_cause ? [" ", h("span", { class: "sub", title: "who caused the collision" }, `by ${t.collision_cause}`)] : null),
         h("td", {}, `${yesNo(t.human_success)} / ${yesNo(t.robot_success)}`),
