@@ -11,7 +11,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy import select
+from sqlalchemy import select, text
 
 from server.api import admin, api_docs, driving, participant
 from server.api.guards import MAX_BODY_BYTES, BodyLimit, SecurityHeaders
@@ -28,9 +28,20 @@ from study_protocol import load_protocol
 log = logging.getLogger("merge_study.app")
 
 
+_DEFAULT_STUDY_LOCK = 0x6D736473  # advisory lock key of the default study ("msds")
+
+
 def ensure_default_study(db: Database) -> list[Study]:
-    """On a fresh database, create the paper's study, open. Returns the open studies."""
+    """On a fresh database, create the paper's study, open. Returns the open studies.
+
+    Nodes starting together create it once: the check and the insert run in one transaction that
+    first takes a lock every node waits on (PostgreSQL: a transaction-level advisory lock; SQLite:
+    the file's write lock, ``BEGIN IMMEDIATE``), so the next node's check sees the study."""
     with db.session() as s:
+        if db.backend == "postgresql":
+            s.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _DEFAULT_STUDY_LOCK})
+        else:  # pysqlite has begun no transaction yet (no write so far): begin one holding the lock
+            s.execute(text("BEGIN IMMEDIATE"))
         if s.scalar(select(Study.id).limit(1)) is None:
             queries.create_study(s, load_protocol(), seed=secrets.randbelow(2**31), status="open")
         studies = s.scalars(select(Study).where(Study.status == "open").order_by(Study.id)).all()
