@@ -32,27 +32,48 @@ def nginx_binary() -> str:
     return found
 
 
-def render_site(listen: str, node_ports: list[int]) -> str:
-    """deploy/nginx/merge-study.conf with its placeholders replaced (a placeholder alone on its line)."""
+def make_certificate(folder: Path) -> tuple[Path, Path]:
+    """A self-signed certificate for 127.0.0.1 and localhost, valid for a day: (certificate, key)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    made = subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+                           "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1",
+                           "-keyout", str(key), "-out", str(cert)], capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr
+    return cert, key
+
+
+def render_site(listen: str, node_ports: list[int], tls: tuple[Path, Path] | None = None) -> str:
+    """deploy/nginx/merge-study.conf with its placeholders replaced (each alone on its line), as
+    docs/deploy.md says: with ``tls`` (certificate, key) nginx listens with TLS on ``listen``."""
     text = SITE_CONF.read_text(encoding="utf-8")
+    listen = f"{listen} ssl" if tls else listen
     text, n_listen = re.subn(r"^(\s*listen )@LISTEN@;$", rf"\g<1>{listen};", text, flags=re.M)
+    certificate = f"ssl_certificate {tls[0]}; ssl_certificate_key {tls[1]};" if tls else ""
+    text, n_tls = re.subn(r"^(\s*)@TLS@$", lambda m: m.group(1) + certificate if certificate else "", text, flags=re.M)
 
     def nodes(match: re.Match) -> str:
         indent = match.group(1)
         return "\n".join(f"{indent}server 127.0.0.1:{port} max_fails=1 fail_timeout=10s;" for port in node_ports)
 
     text, n_nodes = re.subn(r"^(\s*)@NODES@$", nodes, text, flags=re.M)
-    assert n_listen == 1 and n_nodes == 2, "deploy/nginx/merge-study.conf lost a placeholder"
+    assert n_listen == 1 and n_tls == 1 and n_nodes == 2, "deploy/nginx/merge-study.conf lost a placeholder"
+    left = re.findall(r"@[A-Z_]+@", re.sub(r"#.*", "", text))
+    assert not left, f"deploy/nginx/merge-study.conf has placeholders this renderer does not know: {left}"
     return text
 
 
 class Nginx:
-    def __init__(self, folder: Path, node_ports: list[int]):
+    """nginx running the rendered deploy/nginx/merge-study.conf on a free loopback port; with ``tls``
+    (certificate, key) it speaks https/wss there."""
+
+    def __init__(self, folder: Path, node_ports: list[int], tls: tuple[Path, Path] | None = None):
         self.folder = folder
         self.port = free_port()
-        self.base, self.ws_base = f"http://127.0.0.1:{self.port}", f"ws://127.0.0.1:{self.port}"
+        http, ws = ("https", "wss") if tls else ("http", "ws")
+        self.base, self.ws_base = f"{http}://127.0.0.1:{self.port}", f"{ws}://127.0.0.1:{self.port}"
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "merge-study.conf").write_text(render_site(f"127.0.0.1:{self.port}", node_ports))
+        (folder / "merge-study.conf").write_text(render_site(f"127.0.0.1:{self.port}", node_ports, tls))
         user = "user root;\n" if os.geteuid() == 0 else ""  # its workers write temp files in the test's folder
         (folder / "nginx.conf").write_text(f"""\
 {user}worker_processes 1;
@@ -82,7 +103,7 @@ http {{
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             try:
-                httpx.get(self.base + "/healthz", timeout=2)
+                httpx.get(self.base + "/healthz", timeout=2, verify=False)  # the test's own certificate
                 return self
             except httpx.HTTPError:
                 time.sleep(0.1)
