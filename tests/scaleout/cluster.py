@@ -49,8 +49,10 @@ def render_site(listen: str, node_ports: list[int], tls: tuple[Path, Path] | Non
     text = SITE_CONF.read_text(encoding="utf-8")
     listen = f"{listen} ssl" if tls else listen
     text, n_listen = re.subn(r"^(\s*listen )@LISTEN@;$", rf"\g<1>{listen};", text, flags=re.M)
-    certificate = f"ssl_certificate {tls[0]}; ssl_certificate_key {tls[1]};" if tls else ""
-    text, n_tls = re.subn(r"^(\s*)@TLS@$", lambda m: m.group(1) + certificate if certificate else "", text, flags=re.M)
+    n_tls = len(re.findall(r"^\s*# @TLS@$", text, flags=re.M))  # a comment unless replaced
+    if tls:
+        certificate = f"ssl_certificate {tls[0]}; ssl_certificate_key {tls[1]};"
+        text = re.sub(r"^(\s*)# @TLS@$", lambda m: m.group(1) + certificate, text, flags=re.M)
 
     def nodes(match: re.Match) -> str:
         indent = match.group(1)
