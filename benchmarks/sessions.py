@@ -9,8 +9,9 @@ For each N it starts `merge-study serve` on a free loopback port (N idle workers
 instructions -> the practice trial (400 m) over the WebSocket (one asyncio client process on the same
 cores), arriving 10 per second, sending a keys message every 2 s but holding no key (a passive
 participant: the robot must merge around them, so no drive ends early), and reads the server's tick timing
-(GET /api/ops/timing). Lateness is the worker's actual minus scheduled start of each tick; a tick a
-whole tick (0.2 s) late is missed. Frame latency is the client's receive time minus the frame's
+(GET /api/ops/timing, with the monitoring token: tests/procs.py, `ServeProcess.ops`). Lateness is the
+worker's actual minus scheduled start of each tick; a tick a whole tick (0.2 s) late is missed. Frame
+latency is the client's receive time minus the frame's
 `sent_at` (same machine, same clock). CPU is the server, its fork server and its workers together
 (200 % = both cores). Memory is sampled once mid-drive, per process, from /proc/PID/smaps (psutil):
 USS (pages only that process holds) and PSS (shared pages divided among their sharers); RSS counts
@@ -185,13 +186,13 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
             server = psutil.Process(srv.process.pid)
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:  # the pool has started its idle workers
-                h = httpx.get(srv.base + "/healthz").json()
+                h = srv.ops("status")
                 if h["idle_workers"] >= pool and h.get("workers_starting", 0) == 0:
                     break
                 time.sleep(0.5)
             time.sleep(1.0)
             idle_mem = summarise_memory(memory(server), 0)
-            httpx.get(srv.base + "/api/ops/timing?reset=true")
+            srv.ops("timing/reset", "POST")
             cpu0 = cpu_seconds(server)
             t0 = time.monotonic()
             stats = {"latency": [], "gaps": [], "first_frame_s": [], "driving": set(), "busy": 0}
@@ -207,7 +208,7 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
                 while len(stats["driving"]) < n and not any(t.done() for t in tasks):
                     await asyncio.sleep(0.1)
                 if not any(t.done() for t in tasks):  # all N drive at once: the steady window
-                    run_so_far = (await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing?reset=true")).json()
+                    run_so_far = await asyncio.to_thread(srv.ops, "timing/reset", "POST")
                     window.update(t0=time.monotonic(), cpu0=cpu_seconds(server), lat0=len(stats["latency"]),
                                   run_so_far=run_so_far)
                     await asyncio.sleep(2.0)
@@ -215,14 +216,14 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
                     while not any(t.done() for t in tasks):
                         await asyncio.sleep(0.1)
                     window.update(t1=time.monotonic(), cpu1=cpu_seconds(server), lat1=len(stats["latency"]),
-                                  timing=(await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing")).json())
+                                  timing=await asyncio.to_thread(srv.ops, "timing"))
                 return await asyncio.gather(*tasks)
 
             outcomes = asyncio.run(main())
             wall = time.monotonic() - t0
             cpu1 = cpu_seconds(server)
-            rest = httpx.get(srv.base + "/api/ops/timing").json()  # since the window's start
-            health = httpx.get(srv.base + "/healthz").json()
+            rest = srv.ops("timing")  # since the window's start
+            health = srv.ops("status")
     lat = np.array(stats["latency"]) if stats["latency"] else np.array([np.nan])
     mem = summarise_memory(mem_mid, n) if mem_mid else {}
     out = {
@@ -275,7 +276,7 @@ def run_burst(running: int, joining: int, within_s: float, world: str, start_met
                 while len(first["driving"]) < running:  # all of them driving
                     await asyncio.sleep(0.2)
                 await asyncio.sleep(1.0)
-                await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing?reset=true")
+                await asyncio.to_thread(srv.ops, "timing/reset", "POST")
                 window["cpu0"], window["t0"] = cpu_seconds(server), time.monotonic()
                 for j in range(joining):
                     tasks.append(asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link,
@@ -285,9 +286,8 @@ def run_burst(running: int, joining: int, within_s: float, world: str, start_met
                 while len(burst["driving"]) < joining and not all(t.done() for t in tasks[:running]):
                     await asyncio.sleep(0.2)
                 window["t1"], window["cpu1"] = time.monotonic(), cpu_seconds(server)
-                r = await asyncio.to_thread(httpx.get, srv.base + "/api/ops/timing")
-                window["timing"] = r.json()
-                window["health"] = (await asyncio.to_thread(httpx.get, srv.base + "/healthz")).json()
+                window["timing"] = await asyncio.to_thread(srv.ops, "timing")
+                window["health"] = await asyncio.to_thread(srv.ops, "status")
                 return await asyncio.gather(*tasks)
 
             outcomes = asyncio.run(main())

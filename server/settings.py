@@ -22,6 +22,9 @@ Fields:
   per process (host, pid and a random part). Several nodes may share one PostgreSQL (docs/deploy.md).
 - ``heartbeat_s``, ``node_expiry_s``: how often a node stamps its row of ``nodes``, and how long
   without a stamp before the other nodes store its open trials as aborted (2 s and 10 s).
+- ``monitor_token``: a monitor that sends it in ``X-Monitor-Token`` may read ``/api/ops/status``
+  and ``/api/ops/timing`` and reset the timing without an experimenter's login
+  (``MERGE_STUDY_MONITOR_TOKEN``; default '' = only logged-in experimenters).
 - ``api_docs``: who gets ``/docs``, ``/redoc`` and ``/openapi.json``: ``admin`` (default: logged-in
   experimenters), ``public`` (anyone: for development) or ``off``.
 
@@ -75,6 +78,7 @@ class Settings(BaseSettings):
     public_url: str = ""
     forwarded_allow_ips: str = Field("", description="proxies whose X-Forwarded-* headers are believed")
     api_docs: Literal["admin", "public", "off"] = "admin"
+    monitor_token: str = Field("", description="X-Monitor-Token for /api/ops/* ('' = experimenters only)")
     node_id: str = Field("", max_length=64, pattern=r"^[A-Za-z0-9_.:-]*$")
     heartbeat_s: float = Field(2.0, gt=0, le=60, description="period of the node's heartbeat [s]")
     node_expiry_s: float = Field(10.0, gt=0, le=600, description="a node without a heartbeat for this long "

@@ -63,13 +63,14 @@ def session_workers(server_pid: int) -> tuple[list[int], list[int]]:
 
 
 _LINK = re.compile(r"Participant link: \S+(/join/\S+)")
+MONITOR_TOKEN = "tests-monitor-token"  # every test server's MERGE_STUDY_MONITOR_TOKEN (`ServeProcess.ops`)
 
 
 class ServeProcess:
     """`python -m server serve` on a loopback port, its output collected line by line.
 
     `launch` starts it (again, after a kill: on a new port with `new_port`), `wait_ready` waits until
-    it answers /healthz (and has printed the participant link, or names `node_id`); `kill`,
+    it answers /healthz (and has printed the participant link, or /api/ops/status names `node_id`); `kill`,
     `terminate` and `stop` end it. Every session worker and fork server seen (`workers`) is
     remembered, so `stop` leaves nothing of the server running and `alive_children` can tell which
     outlived it.
@@ -79,7 +80,7 @@ class ServeProcess:
                  log_level: str = "warning", args: tuple[str, ...] = (), env: dict[str, str] | None = None):
         self.cwd, self.db_url, self.pool_size, self.world = cwd, db_url, pool_size, world
         self.log_level, self.args = log_level, tuple(args)
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "MERGE_STUDY_MONITOR_TOKEN": MONITOR_TOKEN, **(env or {})}
         self.proc: subprocess.Popen | None = None
         self.output: list[str] = []
         self.children: set[int] = set()
@@ -92,6 +93,13 @@ class ServeProcess:
 
     def log(self) -> str:
         return "".join(self.output)
+
+    def ops(self, path: str = "status", method: str = "GET") -> dict:
+        """``/api/ops/{path}`` with the monitoring token (docs/protocol.md, "Operations")."""
+        r = httpx.request(method, f"{self.base}/api/ops/{path}", headers={"X-Monitor-Token": MONITOR_TOKEN},
+                          timeout=10)
+        r.raise_for_status()
+        return r.json()
 
     def launch(self, new_port: bool = False) -> ServeProcess:
         if new_port:
@@ -108,8 +116,8 @@ class ServeProcess:
 
     def wait_ready(self, timeout_s: float = 60.0, node_id: str | None = None) -> ServeProcess:
         """Until /healthz answers 200 and the participant link is printed (with `node_id`: until
-        /healthz names that node instead); a server that exits or takes longer is an error with its
-        output."""
+        /api/ops/status names that node instead); a server that exits or takes longer is an error with
+        its output."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -117,7 +125,8 @@ class ServeProcess:
             found = _LINK.search(self.log())
             if found or node_id is not None:
                 try:
-                    r = httpx.get(self.base + "/healthz", timeout=2)
+                    r = httpx.get(self.base + ("/healthz" if node_id is None else "/api/ops/status"), timeout=2,
+                                  headers={"X-Monitor-Token": MONITOR_TOKEN})
                     if r.status_code == 200 and (node_id is None or r.json().get("node_id") == node_id):
                         self.study_link = found and found.group(1)
                         return self

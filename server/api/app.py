@@ -13,8 +13,8 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import select
 
-from server.api import admin, api_docs, driving, participant
-from server.api.guards import MAX_BODY_BYTES, BodyLimit, SecurityHeaders
+from server.api import admin, api_docs, driving, ops, participant
+from server.api.guards import MAX_BODY_BYTES, BodyLimit, InputGuard, SecurityHeaders
 from server.db import Database, queries
 from server.db.models import Study
 from server.runtime import flow, nodes
@@ -97,6 +97,7 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
     app = FastAPI(title="Merge Study", version="0.1.0", lifespan=lifespan,
                   description="Runs the double-lane-merge user study of Bansal et al. (IROS 2018).",
                   docs_url=None, redoc_url=None, openapi_url=None)  # api_docs.install: per the setting
+    app.add_middleware(InputGuard)  # inside BodyLimit: the body it reads whole is bounded already
     app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
     app.add_middleware(SecurityHeaders)
 
@@ -119,24 +120,13 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
                             "to take part.")
 
     @app.get("/healthz", tags=["ops"])
-    def healthz(request: Request) -> dict:
-        pool = request.app.state.pool
-        return {"ok": True, "node_id": request.app.state.node_id,
-                "live_trials": len(request.app.state.sessions.live), "idle_workers": pool.idle,
-                "workers": pool.running, "workers_starting": pool.starting, "workers_spawned": pool.spawned,
-                "idle_target": pool.target_idle()}
-
-    @app.get("/api/ops/timing", tags=["ops"])
-    def timing(request: Request, reset: bool = False) -> dict:
-        """Tick lateness on this node since start (or the last reset): p50/p99/max, missed ticks."""
-        t = request.app.state.sessions.timing
-        out = t.summary()
-        if reset:
-            t.reset()
-        return out
+    def healthz() -> dict:
+        """A bare liveness answer for load balancers: the node's figures are behind `/api/ops/*`."""
+        return {"ok": True}
 
     app.include_router(participant.router)
     app.include_router(driving.router)
+    app.include_router(ops.router)
     admin.install(app, settings)
     api_docs.install(app, settings)
     app.mount("/web", StaticFiles(directory=WEB_DIR), name="web")

@@ -32,6 +32,12 @@ router = APIRouter(tags=["participant"])
 JOIN_COOKIE = "ms_join"  # the participant tokens of this browser's first visits ("."-joined)
 JOIN_COOKIE_TOKENS = 8  # a shared lab computer: the last few participants who joined on it
 JOIN_COOKIE_MAX_AGE_S = 30 * 24 * 3600
+# a returning id without its browser's proof: words that do not tell whether the id takes part
+CANNOT_OPEN_TITLE = "This link cannot be opened here"
+CANNOT_OPEN_TEXT = ("The study cannot be opened in this browser with this link. If you have started the study "
+                    "before, please continue in the browser you started in, or go to the address your browser "
+                    "showed then (it contains /p/ and a long code). Otherwise, please contact the researchers "
+                    "through the platform that sent you here.")
 _ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 410: {"model": ErrorOut}, 422: {"model": ErrorOut}}
 
 
@@ -193,10 +199,9 @@ def join(study_token: str, request: Request, db: DbDep):
         if p is not None and not any(hmac.compare_digest(t.encode(), p.token.encode()) for t in proofs):
             # a returning id resumes only in the browser its first visit was in (the cookie), or
             # with its own /p/ link: the study link and an id are not enough to take over a session
-            return message_page("Already taking part", "This id is already taking part in the study. "
-                                "To continue, open the study in the browser you started in, or go to the "
-                                "address your browser showed on your first visit (it contains /p/ and a "
-                                "long code).", status_code=409)
+            # (issue 23) the answer does not say that this id takes part: whoever tries ids learns nothing
+            # from its words, only that this browser cannot open the study with it
+            return message_page(CANNOT_OPEN_TITLE, CANNOT_OPEN_TEXT, status_code=409)
         if p is None and rights.study_full(s, study):
             # the protocol's quota of completed participants is reached: nobody new is admitted
             return message_page("This study is full", "Thank you for your interest. This study has all the "

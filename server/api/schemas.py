@@ -1,19 +1,24 @@
 """Every message of docs/protocol.md as a pydantic model (requests, replies, socket messages).
 
-Request models forbid unknown fields so a misspelt field is an error, not silently ignored.
+Request models (`StrictIn`, server/api/guards.py) forbid unknown fields so a misspelt field is an
+error, not silently ignored, and are strict: a bool is ``true``/``false``, an int a JSON integer, a
+string a JSON string (``{"agree": 0}`` is 422, never a declined consent); no text holds a control
+character.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field, field_validator
+
+from server.api.guards import StrictIn
 
 INT32_MAX = 2**31 - 1  # every integer a request carries fits the database's 32-bit columns (issue 13)
 
 
-class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class _In(StrictIn):
+    pass
 
 
 # --- HTTP: participant flow ---------------------------------------------------------------------
@@ -40,7 +45,16 @@ class AnswersIn(_In):
 
 
 class WithdrawIn(_In):
-    confirm: Literal[True]  # the confirm page's button: a withdrawal is never a side effect of another request
+    # the confirm page's button: a withdrawal is never a side effect of another request; JSON true only
+    # (a Literal[True] would take 1: a literal's check compares values)
+    confirm: bool = Field(json_schema_extra={"const": True})
+
+    @field_validator("confirm")
+    @classmethod
+    def _confirmed(cls, value: bool) -> bool:
+        if value is not True:
+            raise ValueError("a withdrawal needs confirm: true")
+        return value
 
 
 class FocusEventIn(_In):
@@ -139,8 +153,6 @@ class ErrorOut(BaseModel):
 class KeysMsg(_In):
     """Strict: the keys are JSON booleans, not strings or numbers that happen to coerce."""
 
-    model_config = ConfigDict(extra="forbid", strict=True)
-
     type: Literal["keys"]
     up: bool = False
     down: bool = False
@@ -151,8 +163,6 @@ class KeysMsg(_In):
 
 class PingMsg(_In):
     """The page's round-trip probe: the server answers `pong` with the same id at once."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
 
     type: Literal["ping"]
     id: int = Field(ge=0, le=INT32_MAX)

@@ -18,10 +18,11 @@ from starlette.websockets import WebSocketDisconnect
 from server import auth
 from server.api.admin import FIRST_RUN_HINT, PUBLIC_ROUTES, first_run_hint
 from server.auth import COOKIE_NAME, SESSION_SALT, LoginLimiter, hash_password
-from server.db import queries
+from server.db import Database, queries
 from server.db.engine import command_url
 from server.db.models import Admin, Event, Participant, Study
 from tests.admin.conftest import PASSWORD, SECRET, USERNAME
+from tests.db.conftest import pg_admin_url, pg_url  # noqa: F401  (fixtures)
 
 STATE_CHANGING = {"POST", "PUT", "PATCH", "DELETE"}
 
@@ -192,41 +193,100 @@ def test_wrong_password_and_unknown_user_look_the_same_and_both_verify_a_hash(ad
     assert admin_app.client.get("/api/admin/session").status_code == 401
 
 
-def test_failed_logins_are_rate_limited_per_username_and_per_address(admin_app):
+def test_failed_logins_are_limited_per_account_and_address_and_per_address(admin_app):
     a = TestClient(admin_app.app, client=("10.0.0.1", 1000))
     b = TestClient(admin_app.app, client=("10.0.0.2", 1000))
     for _ in range(auth.LOGIN_MAX_FAILURES):
         assert a.post("/api/admin/login", json={"username": USERNAME, "password": "guess"}).status_code == 401
-    r = a.post("/api/admin/login", json={"username": USERNAME, "password": PASSWORD})
+    r = a.post("/api/admin/login", json={"username": USERNAME.upper(), "password": PASSWORD})
     assert r.status_code == 429 and r.json()["detail"]["code"] == "too_many_attempts"
     assert 1 <= int(r.headers["Retry-After"]) <= auth.LOGIN_WINDOW_S
-    # the username is locked from everywhere, even with the right password (case does not help)
-    assert b.post("/api/admin/login", json={"username": USERNAME.upper(), "password": "x"}).status_code == 429
+    # a stranger's failures do not lock the experimenter out at their own address (issue 23)
+    assert b.post("/api/admin/login", json={"username": USERNAME, "password": PASSWORD}).status_code == 200
+    assert a.post("/api/admin/login", json={"username": USERNAME, "password": PASSWORD}).status_code == 429
     # an address that failed too often is locked for every username
     c = TestClient(admin_app.app, client=("10.0.0.3", 1000))
     for i in range(auth.LOGIN_MAX_FAILURES):
         assert c.post("/api/admin/login", json={"username": f"user{i}", "password": "x"}).status_code == 401
     assert c.post("/api/admin/login", json={"username": "someone-else", "password": "x"}).status_code == 429
+    assert c.post("/api/admin/login", json={"username": USERNAME, "password": PASSWORD}).status_code == 429
     assert b.post("/api/admin/login", json={"username": "someone-else", "password": "x"}).status_code == 401
 
 
-def test_the_limiter_forgets_failures_after_its_window():
+def test_the_address_count_forgets_failures_after_its_window():
     now = [1000.0]
     limiter = LoginLimiter(max_failures=3, window_s=60, clock=lambda: now[0])
     for _ in range(3):
-        assert limiter.retry_after_s("user:a") == 0
-        limiter.failed("user:a", "ip:1")
+        assert limiter.retry_after_s("ip:1") == 0
+        wait, _stamp = limiter.reserve("ip:1")
+        assert wait == 0
         now[0] += 10
     # now t = 1030: failures at 1000, 1010, 1020; the first leaves the window at t = 1060
-    assert limiter.retry_after_s("user:a") == 30
-    assert limiter.retry_after_s("ip:1") == 30 and limiter.retry_after_s("user:b") == 0
+    assert limiter.retry_after_s("ip:1") == 30 and limiter.retry_after_s("ip:2") == 0
+    assert limiter.reserve("ip:1") == (30, 0.0)  # refused: nothing counted
     now[0] += 29
-    assert limiter.retry_after_s("user:a") == 1
+    assert limiter.retry_after_s("ip:1") == 1
     now[0] += 1
-    assert limiter.retry_after_s("user:a", "ip:1") == 0
-    limiter.failed("user:a")
-    limiter.succeeded("user:a")
-    assert limiter.retry_after_s("user:a") == 0
+    assert limiter.retry_after_s("ip:1") == 0
+
+
+def test_an_account_at_one_address_backs_off_exponentially_and_a_correct_password_forgives():
+    now = [0.0]
+    limiter = LoginLimiter(max_failures=3, window_s=60, clock=lambda: now[0], backoff_max_s=600)
+    pair, ip = auth.login_keys(" Alice ", "10.0.0.9")
+    assert pair == auth.login_keys("alice", "10.0.0.9")[0] != auth.login_keys("alice", "10.0.0.8")[0]
+    waits = []
+    for _ in range(8):
+        wait = limiter.retry_after_s(pair)
+        now[0] += wait  # wait out the lock, then fail again
+        assert limiter.reserve(pair)[0] == 0
+        waits.append(limiter.retry_after_s(pair))
+    # free for the first failures, then 60 s after the third, doubling each time, at most 600 s
+    assert waits == [0, 0, 60, 120, 240, 480, 600, 600], waits
+    # the pair's failures are forgotten long after the last one ...
+    now[0] += auth.LOGIN_MEMORY_S
+    assert limiter.retry_after_s(pair) == 0
+    assert [limiter.reserve(pair)[0] for _ in range(3)] == [0, 0, 0] and limiter.retry_after_s(pair) == 60
+    # ... or at once by a correct password, which gives the address its place back too
+    now[0] += 60
+    wait, stamp = limiter.reserve(pair, ip)
+    assert wait == 0
+    limiter.release(stamp, pair, ip)
+    assert limiter.retry_after_s(pair, ip) == 0
+
+
+@pytest.mark.postgres
+def test_the_shared_limiter_backs_off_per_account_and_address(request):
+    """The database limiter of several nodes (server/api/admin/limits.py) follows the same rule."""
+    from server.api.admin.limits import DbLoginLimiter
+
+    database = Database(request.getfixturevalue("pg_url"))
+    database.upgrade()
+    try:
+        a, b = DbLoginLimiter(lambda: database), DbLoginLimiter(lambda: database)
+        pair_a, ip_a = auth.login_keys(USERNAME, "10.0.0.1")
+        for i in range(auth.LOGIN_MAX_FAILURES):
+            wait, stamp = (a if i % 2 else b).reserve(pair_a, ip_a)
+            assert wait == 0 and len(stamp) == 2
+        wait, stamp = b.reserve(pair_a, ip_a)
+        assert auth.LOGIN_WINDOW_S - 5 <= wait <= auth.LOGIN_WINDOW_S and stamp == ()
+        # the same account from another address is not locked out; its success leaves A's count alone
+        pair_b, ip_b = auth.login_keys(USERNAME, "10.0.0.2")
+        wait, stamp = a.reserve(pair_b, ip_b)
+        assert wait == 0
+        a.release(stamp, pair_b, ip_b)
+        assert b.retry_after_s(pair_a) > 0 and b.retry_after_s(pair_b, ip_b) == 0
+        # one more failure after the lock: twice as long (the rows are moved back in time)
+        from sqlalchemy import text
+
+        with database.session() as s:
+            s.execute(text("UPDATE login_attempts SET at = at - make_interval(secs => :s)"),
+                      {"s": auth.LOGIN_WINDOW_S + 1})
+        assert a.retry_after_s(pair_a, ip_a) == 0
+        assert a.reserve(pair_a)[0] == 0
+        assert 2 * auth.LOGIN_WINDOW_S - 5 <= a.retry_after_s(pair_a) <= 2 * auth.LOGIN_WINDOW_S
+    finally:
+        database.dispose()
 
 
 @pytest.mark.parametrize("headers", [{"Origin": "https://evil.example"}, {"Origin": "null"},

@@ -248,13 +248,13 @@ def test_a_participants_next_trial_reuses_a_warm_worker(server):
             end, _ = await _until(ws, "trial_end", timeout=60)
             return end
 
-    before = client.get(f"{server.base}/healthz").json()
+    before = server.ops("status")
     for index in range(2):
         asyncio.run(one_trial())
         r = client.post(f"{server.base}/api/p/{token}/answers",
                         json={"trial_index": index, "q1": 1, "q2": 1, "response_time_s": 1.0})
         assert r.json()["trial_index"] == index + 1
-    after = client.get(f"{server.base}/healthz").json()
+    after = server.ops("status")
     # the pool keeps its idle workers topped up, but a finished trial's worker is reused, not replaced
     assert after["workers_spawned"] - before["workers_spawned"] <= 1
     assert after["idle_workers"] >= 2 and after["live_trials"] == 0

@@ -12,7 +12,7 @@ from server.api.admin.context import context, fail
 from server.api.admin.schemas import LoginIn, OkOut, SessionOut
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.schemas import ErrorOut
-from server.auth import COOKIE_NAME, SESSION_MAX_AGE_S, verify_password
+from server.auth import COOKIE_NAME, SESSION_MAX_AGE_S, login_keys, verify_password
 from server.db import queries
 from server.db.models import AdminSession, utcnow
 
@@ -39,7 +39,9 @@ def login(body: LoginIn, request: Request):
     """Check the password and set the session cookie (HttpOnly, SameSite=Strict, 12 h)."""
     _check_origin(request)
     ctx = context(request)
-    keys = (f"user:{body.username.strip().lower()}", f"ip:{request.client.host if request.client else '?'}")
+    # per (account, client address) and per address: failures elsewhere never lock the experimenter
+    # out here (behind a configured proxy the address is the forwarded one: --forwarded-allow-ips)
+    keys = login_keys(body.username, request.client.host if request.client else "?")
     # counted before the (slow) password check, in one locked step: a concurrent burst cannot slip past
     wait, stamp = ctx.limiter.reserve(*keys)
     if wait:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict
+from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
 from sqlalchemy import select
@@ -18,7 +19,7 @@ from server.api.admin.schemas import (
 )
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study, live_participant_ids, study_out
-from server.api.guards import DbId
+from server.api.guards import DbId, QueryBool
 from server.db import queries, rights
 from server.db.models import ClientMeasurement, Event, Participant, Trial
 from server.runtime import flow
@@ -106,7 +107,8 @@ def _balance(rows: list[ConditionRow]) -> BalanceOut:
 
 @router.get("/studies/{study_id}/dashboard", response_model=DashboardOut, responses=ERRORS)
 def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
-              include_simulated: bool = Query(False, description="count simulated participants' trials too"),
+              include_simulated: Annotated[QueryBool, Query(
+                  description="count simulated participants' trials too")] = False,
               ) -> DashboardOut:
     """Participants (status, progress, last activity), trials per condition (non-practice) and exclusions."""
     live = {lt.participant_id: lt.state for lt in request.app.state.sessions.live.values()}

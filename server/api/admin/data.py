@@ -12,7 +12,7 @@ import shutil
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse
@@ -22,7 +22,7 @@ from starlette.background import BackgroundTask
 from server.api.admin.context import fail
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study
-from server.api.guards import DbId, csp_for_html
+from server.api.guards import DbId, QueryBool, csp_for_html
 from server.db import queries
 from server.db.export import ExportError, export
 from server.db.models import Participant, Trial
@@ -75,7 +75,8 @@ def export_zip(study_id: DbId, admin: CurrentAdmin, request: Request):
 def report(study_id: DbId, admin: CurrentAdmin, request: Request,
            format: Literal["html", "zip"] = Query("html", description="report.html alone (self-contained), "
                                                   "or a zip of the report folder (figures, tables, stats.json)"),
-           include_simulated: bool | None = Query(None, description="default: the protocol's exclusions setting")):
+           include_simulated: Annotated[QueryBool | None, Query(
+               description="default: the protocol's exclusions setting")] = None):
     """The analysis report of the study (`merge-study report` on its export). 409 while no trial has
     ended yet."""
     with request.app.state.db.session() as s:
@@ -125,8 +126,9 @@ def report(study_id: DbId, admin: CurrentAdmin, request: Request,
 
 @router.get("/studies/{study_id}/archive.zip", response_class=FileResponse, responses=_DOWNLOAD_ERRORS)
 def archive_zip(study_id: DbId, admin: CurrentAdmin, request: Request,
-                include_simulated: bool | None = Query(None, description="the report analyses simulated "
-                                                       "participants too (default: the protocol's exclusions)")):
+                include_simulated: Annotated[QueryBool | None, Query(
+                    description="the report analyses simulated participants too (default: the protocol's "
+                    "exclusions)")] = None):
     """``study<ID>-archive.zip``, the study archive of `merge-study archive`: the export tables and
     codebook, a Frictionless ``datapackage.json`` and a Psych-DS ``dataset_description.json``, the
     protocol files and hash, provenance and dependency versions, and the report when the data allows it."""

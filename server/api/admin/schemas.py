@@ -6,13 +6,15 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
+
+from server.api.guards import StrictIn
 
 MAX_BATCH = 500  # links per request
 
 
-class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class _In(StrictIn):
+    """Strict (server/api/guards.py): ``{"count": true}`` is 422, no text holds a control character."""
 
 
 # --- session ------------------------------------------------------------------------------------
@@ -48,6 +50,8 @@ class ProtocolSourceIn(_In):
     file_name: str = Field("protocol.toml", max_length=100)
     texts: dict[str, str] = Field(default_factory=dict, description="file name -> Markdown, as the TOML names them")
     crowdsourcing: CrowdsourcingIn | None = None
+
+    multiline = frozenset({"toml", "texts"})  # files: lines and tabs
 
 
 class StudyCreateIn(ProtocolSourceIn):
@@ -215,6 +219,8 @@ class ClientFlagRow(BaseModel):
 
 class DeleteIn(_In):
     reason: str = Field(min_length=1, max_length=500, description="why the data are deleted (kept in the audit)")
+
+    multiline = frozenset({"reason"})  # free text
 
 
 class DeletionOut(BaseModel):

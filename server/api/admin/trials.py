@@ -13,7 +13,7 @@ from server.api.admin.dashboard import abort_reasons
 from server.api.admin.schemas import AnswerOut, ReplayConfig, TrialDetailOut, TrialRow, TrialsOut
 from server.api.admin.security import DOCUMENTED, AdminAPIRoute, CurrentAdmin
 from server.api.admin.studies import ERRORS, get_study
-from server.api.guards import INT32_MAX, DbId
+from server.api.guards import INT32_MAX, DbId, QueryBool
 from server.db import queries
 from server.db.models import Event, Participant, Response, Study, Tick, Trial
 from study_protocol.schema import Protocol
@@ -61,8 +61,8 @@ def list_trials(
                                 "adaptive_rule is given too (then the adaptive trials that started at it)"),
     adaptive_rule: Literal["complement", "match", "fixed"] | None = Query(
         None, description="adaptive trials of this rule only (their alpha is the robot's at the start)"),
-    answered: bool | None = None,
-    simulated: bool | None = None,
+    answered: QueryBool | None = None,
+    simulated: QueryBool | None = None,
     limit: int = Query(200, ge=1, le=2000),
     offset: int = Query(0, ge=0, le=INT32_MAX),
 ) -> TrialsOut:
