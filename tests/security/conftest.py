@@ -10,6 +10,7 @@ from pathlib import Path
 
 import httpx
 from sqlalchemy import create_engine, inspect, text
+from sqlalchemy.pool import NullPool
 
 from server.auth import hash_password
 from server.db import Database, queries
@@ -36,10 +37,11 @@ class Server(ServeProcess):
 
 @contextmanager
 def serve(tmp_path: Path, *args: str, protocol: Protocol | None = None, env: dict[str, str] | None = None,
-          pool_size: int = 0, timeout_s: float = 60.0):
+          pool_size: int = 0, timeout_s: float = 60.0, db_url: str | None = None):
     """`merge-study serve` (kinematic world) on a free loopback port, with the admin USERNAME; ``protocol``:
-    a study of it (open) is created first and is the study of the printed link."""
-    db_url = f"sqlite:///{tmp_path / 'study.sqlite'}"
+    a study of it (open) is created first and is the study of the printed link. ``db_url``: an empty
+    database to use (PostgreSQL: tests/db/conftest.py, ``pg_url``) instead of a SQLite file."""
+    db_url = db_url or f"sqlite:///{tmp_path / 'study.sqlite'}"
     db = Database(db_url)
     db.upgrade()
     with db.session() as s:
@@ -56,19 +58,36 @@ def serve(tmp_path: Path, *args: str, protocol: Protocol | None = None, env: dic
 
 
 def stored_rows(db_url: str, skip: frozenset[tuple[str, str]] = frozenset()) -> dict[str, list[str]]:
-    """Every stored row (every table, ordered, as text), less the (table, column)s in ``skip``."""
-    engine = create_engine(db_url)
-    try:
-        out = {}
-        with engine.connect() as conn:
-            for table in sorted(inspect(conn).get_table_names()):
-                cols = [f'"{c["name"]}"' for c in inspect(conn).get_columns(table)
-                        if (table, c["name"]) not in skip]
-                rows = conn.execute(text(f'SELECT {", ".join(cols)} FROM "{table}"')).all()
-                out[table] = sorted(repr(tuple(r)) for r in rows)
-        return out
-    finally:
-        engine.dispose()
+    """Every stored row (every table, ordered, as text), less the (table, column)s in ``skip``.
+
+    One connection and one reading of the schema per database (`_tables`): the servers' schema does not
+    change while a test runs, and reading it for every request made the fuzzing slow on PostgreSQL."""
+    engine = _engine(db_url)
+    out = {}
+    with engine.connect() as conn:
+        for table, columns in _tables(db_url).items():
+            cols = [f'"{c}"' for c in columns if (table, c) not in skip]
+            rows = conn.execute(text(f'SELECT {", ".join(cols)} FROM "{table}"')).all()
+            out[table] = sorted(repr(tuple(r)) for r in rows)
+    return out
+
+
+_ENGINES: dict[str, object] = {}
+_TABLES: dict[str, dict[str, list[str]]] = {}
+
+
+def _engine(db_url: str):
+    if db_url not in _ENGINES:
+        _ENGINES[db_url] = create_engine(db_url, poolclass=NullPool)  # no connection kept between calls
+    return _ENGINES[db_url]
+
+
+def _tables(db_url: str) -> dict[str, list[str]]:
+    if db_url not in _TABLES:
+        with _engine(db_url).connect() as conn:
+            found = inspect(conn)
+            _TABLES[db_url] = {t: [c["name"] for c in found.get_columns(t)] for t in sorted(found.get_table_names())}
+    return _TABLES[db_url]
 
 
 def stored_digest(db_url: str, skip: frozenset[tuple[str, str]] = frozenset()) -> str:

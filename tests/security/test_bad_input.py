@@ -228,3 +228,37 @@ def test_the_monitor_token_is_off_unless_set(tmp_path):
     with TestClient(app) as c:
         assert c.get("/api/ops/status", headers={"X-Monitor-Token": ""}).status_code == 401
         assert c.get("/healthz").json() == {"ok": True}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_issues_nul_requests_against_a_real_server(backend, request, tmp_path):
+    """The requests of issue 23 through uvicorn (its own percent-decoding of the path and query), on
+    each database: 422 each (PostgreSQL answered 500, psycopg.DataError; SQLite stored the NUL)."""
+    import httpx
+
+    from tests.security.conftest import PASSWORD as SERVE_PASSWORD
+    from tests.security.conftest import USERNAME as SERVE_USERNAME
+    from tests.security.conftest import serve
+
+    db_url = None if backend == "sqlite" else request.getfixturevalue("pg_url")
+    with serve(tmp_path, db_url=db_url) as srv, httpx.Client(base_url=srv.base, timeout=30) as c:
+        r = c.post("/api/admin/login", json={"username": SERVE_USERNAME, "password": SERVE_PASSWORD})
+        csrf = {"X-CSRF-Token": r.json()["csrf_token"]}
+        token = c.get(srv.study_link, follow_redirects=False).headers["location"].rsplit("/", 1)[1]
+        before = stored_rows(srv.db_url, VOLATILE | {("nodes", "heartbeat_at")})
+        for path in (f"{srv.study_link}?label=a%00b", f"{srv.study_link}?PROLIFIC_PID=a%00b", "/p/a%00b",
+                     "/join/a%00b", "/api/p/a%00b/state", "/api/admin/studies/1/trials?participant=a%00b",
+                     "/api/admin/studies/1/links.csv?batch=a%00b"):
+            r = c.get(path, follow_redirects=False)
+            assert r.status_code == 422, (path, r.status_code, r.text[:300])
+        for path, body in ((f"/api/p/{token}/withdraw", b'{"confirm": true, "x\\u0000": 1}'),
+                           ("/api/p/a%00b/withdraw", b'{"confirm": true}'),
+                           ("/api/admin/login", b'{"username": "\\u0000", "password": "x"}'),
+                           ("/api/admin/studies/1/links", b'{"label": "a\\u0000b"}'),
+                           ("/api/admin/studies", b'{"shipped": "paper", "name": "a\\u0000b"}')):
+            r = c.post(path, content=body, headers={**csrf, "Content-Type": "application/json"})
+            assert r.status_code == 422, (path, r.status_code, r.text[:300])
+            assert r.json()["detail"]["code"] == "invalid"
+        assert not changed(before, stored_rows(srv.db_url, VOLATILE | {("nodes", "heartbeat_at")}))
+        assert c.get(f"/api/p/{token}/state").json()["step"] == "consent"
+        assert "Traceback" not in srv.log() and "DataError" not in srv.log()

@@ -2,7 +2,8 @@
 server on loopback, as a logged-in experimenter (issue 13): valid and invalid requests of every
 operation, each sent as generated and again with its path pointing at a real participant, study and
 trial. No answer is a 5xx, the server logs no traceback, and a refused request (4xx) changes nothing
-stored. The figures of the run are printed (docs/reliability.md, "Bad input and security")."""
+stored. On SQLite and on PostgreSQL (issue 23: a NUL byte was a 500 there). The figures of the run are
+printed (docs/reliability.md, "Bad input and security")."""
 
 from __future__ import annotations
 
@@ -17,12 +18,16 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 
+from server.api.guards import text_problem
 from server.db import Database
 from tests.admin.conftest import drive
+from tests.db.conftest import BACKENDS, pg_admin_url, pg_url  # noqa: F401  (fixtures)
 from tests.security.conftest import changed, serve, stored_rows
 
 EXAMPLES = 8  # per operation and generation mode (each sent up to four times)
 HUGE = 2**63  # past every database integer column: such values must be refused by the schema (422)
+# what changes without a request: a participant's last visit, and on PostgreSQL the node's heartbeat
+VOLATILE = frozenset({("participants", "last_seen_at"), ("nodes", "heartbeat_at")})
 
 
 def _huge(value):
@@ -41,9 +46,11 @@ def _huge(value):
     return None
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    with serve(tmp_path_factory.mktemp("fuzz")) as srv:
+@pytest.fixture(params=BACKENDS)
+def server(request, tmp_path):
+    db_url = None if request.param == "sqlite" else request.getfixturevalue("pg_url")
+    with serve(tmp_path, db_url=db_url) as srv:
+        srv.backend = request.param
         yield srv
 
 
@@ -56,6 +63,7 @@ def _session(srv) -> tuple[requests.Session, str]:
     return s, csrf
 
 
+@pytest.mark.timeout(900)  # about 1000 requests, every stored row read before and after each
 def test_every_route_survives_fuzzing(server):
     session, _csrf = _session(server)
     with httpx.Client(base_url=server.base) as c:  # a participant past the practice drive, and its trial
@@ -74,7 +82,7 @@ def test_every_route_survives_fuzzing(server):
     real = {"token": token, "study_id": 1, "trial_id": trial_id}
     schema = schemathesis.openapi.from_dict(schema_doc)
     # logout would end the fuzzing session: it is sent without the session (test_http_guards covers it)
-    volatile = frozenset({("participants", "last_seen_at")})
+    volatile = VOLATILE
     figures: Counter = Counter()
     failures: list[str] = []
     t0 = time.monotonic()
@@ -93,6 +101,8 @@ def test_every_route_survives_fuzzing(server):
         elif status >= 400:
             figures["refused"] += 1
             diff = changed(before, stored_rows(server.db_url, volatile))
+            if case.path == "/api/admin/login" and status == 401:
+                diff.pop("login_attempts", None)  # a failed login is counted (on PostgreSQL, in this table)
             if diff:
                 failures.append(f"refused {case.method} {case.formatted_path} ({status}) changed {diff}")
         else:
@@ -127,7 +137,7 @@ def test_every_route_survives_fuzzing(server):
             fuzz_operation(op, mode)
     elapsed = time.monotonic() - t0
     log = server.log()
-    print(f"\nFIGURES http-fuzz: operations={len(operations)} sent={figures['sent']} "
+    print(f"\nFIGURES http-fuzz ({server.backend}): operations={len(operations)} sent={figures['sent']} "
           f"refused={figures['refused']} accepted={figures['accepted']} 5xx={figures['5xx']} "
           f"tracebacks={log.count('Traceback')} seconds={elapsed:.0f}")
     assert not failures, "\n".join(failures[:20])
@@ -141,9 +151,11 @@ def test_the_links_outside_the_schema_survive_fuzzing(server):
 
     from hypothesis import strategies as st
 
-    volatile = frozenset({("participants", "last_seen_at")})
+    volatile = VOLATILE
     figures: Counter = Counter()
-    texts = st.text(st.characters(codec="utf-8", exclude_categories=["Cs"]), max_size=40)
+    # any text, control characters too (a NUL was stored on SQLite and a 500 on PostgreSQL: issue 23)
+    texts = st.text(st.characters(codec="utf-8", exclude_categories=["Cs"]), max_size=40) | st.sampled_from(
+        ["a\x00b", "\x00", "id\x1b[31m", "x\x85y", "tab\there", "line\nbreak", "\x7f"])
 
     @settings(max_examples=60, deadline=None, database=None, phases=[Phase.generate],
               suppress_health_check=list(HealthCheck))
@@ -157,12 +169,17 @@ def test_the_links_outside_the_schema_survive_fuzzing(server):
             before = stored_rows(server.db_url, volatile)
             r = c.get(path, params=params, follow_redirects=False)
             figures["sent"] += 1
-            assert r.status_code in (200, 303, 404, 409), (path, params, r.status_code)
+            assert r.status_code in (200, 303, 404, 409, 422), (path, params, r.status_code)
+            sent = list(params.values()) + ([] if page == "join" and real_link else [token])
+            if any(text_problem(t) for t in sent):  # a control character anywhere: refused, said so
+                assert r.status_code == 422, (path, params, r.status_code)
+                figures["control"] += 1
             if r.status_code >= 400:
                 figures["refused"] += 1
                 assert not changed(before, stored_rows(server.db_url, volatile)), (path, params)
             assert "content-security-policy" in r.headers
 
     one()
-    print(f"\nFIGURES link-fuzz: sent={figures['sent']} refused={figures['refused']} 5xx=0")
+    print(f"\nFIGURES link-fuzz ({server.backend}): sent={figures['sent']} refused={figures['refused']} "
+          f"control={figures['control']} 5xx=0")
     assert "Traceback" not in server.log()

@@ -72,6 +72,20 @@ def test_forwarded_for_is_believed_from_a_configured_proxy_only(tmp_path):
         assert "Traceback" not in srv.log()
 
 
+def test_a_strangers_failures_do_not_lock_the_experimenter_out_at_their_address(tmp_path):
+    """Behind a configured proxy (the forwarded address is the client's): five wrong passwords for the
+    account from one address lock that address out of it, not the experimenter at theirs (issue 23)."""
+    with serve(tmp_path, "--forwarded-allow-ips", "127.0.0.1") as srv:
+        def login(password: str, address: str) -> int:
+            return httpx.post(srv.base + "/api/admin/login", headers={"X-Forwarded-For": address},
+                              json={"username": USERNAME, "password": password}).status_code
+
+        assert [login("wrong password", "203.0.113.7") for _ in range(LOGIN_MAX_FAILURES)] == [401] * LOGIN_MAX_FAILURES
+        assert login(PASSWORD, "203.0.113.7") == 429  # the stranger's address: locked, the right password too
+        assert login(PASSWORD, "198.51.100.20") == 200  # the experimenter's own address: not locked out
+        assert "Traceback" not in srv.log()
+
+
 def _chunked_upload(base: str, path: str, total: int, chunk: int = 8 * 1024) -> tuple[int, int]:
     """Send a chunked POST of ``total`` bytes, stopping once the server answers; (status, bytes sent)."""
     host, port = base.removeprefix("http://").split(":")

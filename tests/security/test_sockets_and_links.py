@@ -166,7 +166,10 @@ def test_a_returning_crowdsourcing_id_needs_the_first_visits_cookie(server):
     before = stored_digest(server.db_url)
     with httpx.Client() as other:  # someone else with the study link and the id
         r = other.get(server.base + server.study_link + "?PROLIFIC_PID=pid-returning", follow_redirects=False)
-        assert r.status_code == 409 and "already taking part" in r.text and token not in r.text
+        assert r.status_code == 409 and token not in r.text
+        # the answer does not tell that this id takes part (issue 23): the page names no id and does
+        # not say "taking part"; it is the same page whichever taken id is tried
+        assert "taking part" not in r.text and "pid-returning" not in r.text and "cannot be opened" in r.text
         assert "frame-ancestors 'none'" in r.headers["content-security-policy"]
         forged = other.get(server.base + server.study_link + "?PROLIFIC_PID=pid-returning",
                            cookies={JOIN_COOKIE: "not-the-token"}, follow_redirects=False)
