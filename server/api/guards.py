@@ -12,7 +12,8 @@ and the bounds of every integer a request can carry (issue 13).
 - `DbId`, `Int32`: integer path/query/body values the database can hold (32-bit signed, ``le=2**31-1``),
   so an out-of-range value is 422, never an overflow in the database driver.
 - `InputGuard` (issue 23): every text that comes in, in one place, before any route runs: the path,
-  every query (and form) parameter's name and value, and every string of a JSON body (keys too) must
+  the client address (which a configured proxy's ``X-Forwarded-For`` sets, and the login limit
+  stores), every query (and form) parameter's name and value, and every string of a JSON body (keys too) must
   be valid Unicode without control characters (NUL, C0, DEL, C1; a JSON string may hold tab, newline
   and CR, which single-line fields refuse in `StrictIn`) -> 422 naming the field, nothing stored, the
   same on SQLite and PostgreSQL. A JSON body is UTF-8 without a byte-order mark: another
@@ -269,6 +270,9 @@ class InputGuard:
         problem = text_problem(scope.get("path", ""))
         if problem:
             return f"path: {problem}"
+        client = scope.get("client")
+        if client and text_problem(str(client[0])):  # a forwarded address (a configured proxy's header)
+            return f"client address (X-Forwarded-For): {text_problem(str(client[0]))}"
         query = scope.get("query_string", b"").decode("latin-1")
         try:
             pairs = parse_qsl(query, keep_blank_values=True, encoding="utf-8", errors="strict")

@@ -21,7 +21,7 @@ from tests.db.conftest import BACKENDS, pg_admin_url, pg_url  # noqa: F401  (fix
 from tests.security.conftest import changed, stored_rows
 
 USERNAME, PASSWORD = "erin", "a long enough password"
-VOLATILE = frozenset({("participants", "last_seen_at")})
+VOLATILE = frozenset({("participants", "last_seen_at"), ("nodes", "heartbeat_at")})  # PostgreSQL: the heartbeat
 # NUL, other C0, DEL, C1 (NEL), a lone surrogate: each refused wherever a text comes in
 BAD = ["\x00", "\x01", "\x1b", "\x7f", "\x85", "\x9f"]
 
@@ -116,6 +116,16 @@ def test_control_characters_in_any_text_are_refused_and_nothing_is_stored(app):
     # text that is fine is taken: other scripts, emoji, U+2028
     r = c.post(f"/api/admin/studies/{study}/links", json={"label": "Zoë \u2028北京 🚗"}, headers=csrf)
     assert r.status_code == 201 and r.json()["links"][0]["label"] == "Zoë \u2028北京 🚗"
+
+
+def test_a_client_address_with_a_control_character_is_refused(app):
+    """The address a configured proxy forwards is stored by the login limit (on PostgreSQL)."""
+    before = app.rows()
+    for address in ("10.0.0.1\x85", "10.0.0.1\x00"):
+        forwarded = TestClient(app.app, client=(address, 5000))
+        r = forwarded.post("/api/admin/login", json={"username": USERNAME, "password": "wrong password"})
+        assert r.status_code == 422 and "client address" in _problem(r), r.text
+    assert not changed(before, app.rows())
 
 
 def test_a_socket_path_with_a_control_character_is_closed_with_a_reason(app):
@@ -245,7 +255,7 @@ def test_the_issues_nul_requests_against_a_real_server(backend, request, tmp_pat
         r = c.post("/api/admin/login", json={"username": SERVE_USERNAME, "password": SERVE_PASSWORD})
         csrf = {"X-CSRF-Token": r.json()["csrf_token"]}
         token = c.get(srv.study_link, follow_redirects=False).headers["location"].rsplit("/", 1)[1]
-        before = stored_rows(srv.db_url, VOLATILE | {("nodes", "heartbeat_at")})
+        before = stored_rows(srv.db_url, VOLATILE)
         for path in (f"{srv.study_link}?label=a%00b", f"{srv.study_link}?PROLIFIC_PID=a%00b", "/p/a%00b",
                      "/join/a%00b", "/api/p/a%00b/state", "/api/admin/studies/1/trials?participant=a%00b",
                      "/api/admin/studies/1/links.csv?batch=a%00b"):
@@ -259,6 +269,6 @@ def test_the_issues_nul_requests_against_a_real_server(backend, request, tmp_pat
             r = c.post(path, content=body, headers={**csrf, "Content-Type": "application/json"})
             assert r.status_code == 422, (path, r.status_code, r.text[:300])
             assert r.json()["detail"]["code"] == "invalid"
-        assert not changed(before, stored_rows(srv.db_url, VOLATILE | {("nodes", "heartbeat_at")}))
+        assert not changed(before, stored_rows(srv.db_url, VOLATILE))
         assert c.get(f"/api/p/{token}/state").json()["step"] == "consent"
         assert "Traceback" not in srv.log() and "DataError" not in srv.log()
