@@ -151,15 +151,18 @@ def test_an_admin_session_works_on_every_node_and_the_login_limit_is_shared(clus
         listed = httpx.get(f"{a.base}/api/admin/studies/{study_id}/links", cookies={"ms_admin": cookie}, timeout=30)
         assert "N" in {link["label"] for link in listed.json()["links"]}, listed.text
 
-    # failed logins of one name spread over both nodes (each from another forwarded address): the
-    # sixth is refused on either node, because the count is in the database
-    for i, node in enumerate([a, b, a, b, a]):
+    # failed logins of one name from one (forwarded) address spread over both nodes: the sixth is
+    # refused on either node, because the count is in the database; the same name from another
+    # address is not locked out (the count is per account and address, issue 23)
+    for node in (a, b, a, b, a):
         assert _login(node.base, httpx.Client(), user="mallory", password="wrong password",
-                      forwarded_for=f"10.0.0.{i + 1}").status_code == 401
+                      forwarded_for="10.0.0.1").status_code == 401
     for node in (a, b):
         refused = _login(node.base, httpx.Client(), user="mallory", password="wrong password",
-                         forwarded_for="10.0.0.99")
+                         forwarded_for="10.0.0.1")
         assert refused.status_code == 429 and int(refused.headers["Retry-After"]) > 0
+    assert _login(b.base, httpx.Client(), user="mallory", password="wrong password",
+                  forwarded_for="10.0.0.2").status_code == 401
     # behind the proxy each client counts by its own (forwarded) address: one address locked by five
     # failures does not lock out the experimenter's
     for i in range(5):
