@@ -12,7 +12,7 @@
   out at their own address). `login_keys` names the two keys. After `LOGIN_MAX_FAILURES` failures of
   one account from one address that pair waits `LOGIN_WINDOW_S` after its last failure, and twice as
   long after each further failure, at most `LOGIN_BACKOFF_MAX_S`; its failures are forgotten
-  `LOGIN_MEMORY_S` after the last one, or at a correct password. One address may fail
+  together `LOGIN_MEMORY_S` after the last one, or at a correct password. One address may fail
   `LOGIN_MAX_FAILURES` times in any `LOGIN_WINDOW_S`, whatever the account names. A login takes its
   place in the counts (`reserve`) before the password is checked, in one locked step, so a burst of
   concurrent attempts cannot all pass the check while the slow hash runs; a correct password gives
@@ -177,8 +177,9 @@ class LoginLimiter:
         if key.startswith(PAIR_PREFIX):
             if times and now - times[-1] >= memory:  # the pair's last failure is old: all forgotten
                 times.clear()
-        while times and now - times[0] >= memory:
-            times.popleft()
+        else:
+            while times and now - times[0] >= memory:
+                times.popleft()
         if not times:
             self._failures.pop(key, None)
         return times
