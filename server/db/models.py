@@ -17,7 +17,8 @@ names follow ``NAMING`` so migrations name them the same on every backend.
 - ``ClientMeasurement``: what the participant's page measured during one trial (device, frame rate,
   round trip, focus), sent by the page at the trial's end; at most one per trial.
 - ``Deletion``: the append-only audit of deleted participant data (who, when, whose public id, why;
-  never the data). Triggers refuse UPDATE and DELETE on it (migration 0008).
+  never the data). Triggers refuse UPDATE and DELETE on it (migration 0008) and an insert of an id that
+  exists (migration 0011: INSERT OR REPLACE, ON CONFLICT).
 - ``Admin``: experimenter accounts (the password hash is made by the API, never stored in clear).
 """
 
