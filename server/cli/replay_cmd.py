@@ -1,7 +1,12 @@
 """`merge-study replay`: re-simulate a stored trial and check it bit for bit; its SUMO FCD file.
 
-Exit status: 0 when the replay is identical, 1 when it differs (the first differing tick is
-printed), 2 for a request that cannot be served (one line ``error: ...``).
+Every stored input of the trial is used and every stored output compared (server/runtime/replay.py,
+`TRIAL_COLUMNS` and `TICK_COLUMNS`). On the trial's own world the comparison is exact; with
+``--world`` naming the other world it is within ``CROSS_WORLD_TOLERANCE`` (1e-9, absolute), and the
+first line says ``identical within 1e-09``.
+
+Exit status: 0 when the replay is identical, 1 when it differs (the first difference is printed by
+field: a tick's, or the trial's record), 2 for a request that cannot be served (one line ``error: ...``).
 """
 
 from __future__ import annotations
@@ -20,12 +25,14 @@ def replay(
     trial: Annotated[int, typer.Option("--trial", help="the trial's id (trials.csv: trial_id)")],
     db: DbOption = None,
     world: Annotated[str | None, typer.Option(
-        help="sumo or kinematic (default: the world the trial ran in)")] = None,
+        help="sumo or kinematic (default: the world the trial ran in, compared bit for bit); the other world "
+             "is compared within an absolute tolerance of 1e-9 per float (m, m/s, reward, value)")] = None,
     fcd: Annotated[Path | None, typer.Option(
         "--fcd", help="also write the stored trial as SUMO floating car data (plays in sumo-gui)")] = None,
 ) -> None:
-    """Re-run a stored trial from its protocol, seeds and recorded human actions; print `identical`
-    or the first tick that differs and by how much."""
+    """Re-run a stored trial from its protocol, start draw, seeds and recorded keys; compare every
+    stored output; print `identical` (`identical within 1e-09` on the other world) or the first
+    difference by field and by how much."""
     from server.db.models import WORLDS
     from server.runtime.replay import ReplayError, load_stored, write_fcd
     from server.runtime.replay import replay as run_replay

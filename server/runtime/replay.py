@@ -4,21 +4,34 @@
     replay(stored, world=None) -> ReplayReport    re-run it; `report.identical`, `report.text()`
     write_fcd(stored, path)                       its ticks as SUMO floating car data (sumo-gui, SUMO's tools)
 
-A trial is a pure function of what is stored: the study's protocol (checked against its SHA-256),
-the trial's start draw (lanes, speeds, road, alpha), the robot's planner mode, safety layer, paper
-mode's budget and the seed of its tie-break generator (``trials.tiebreak_seed``), and per tick the
-human's applied action (the participant's keys, as the key latch mapped them). The replay drives the
-stored human actions, lets the planner choose the robot's, steps the same world and compares every
-state, action, reward and collision flag with exact float equality (bit for bit).
+A trial is a pure function of what is stored. Every stored column of ``trials`` and ``ticks`` is
+classified below (`TRIAL_COLUMNS`, `TICK_COLUMNS`; tests/runtime/test_replay.py fails for a column
+that is not): an *input* the replay uses, an *output* it recomputes and compares, a *record* of a
+budget-cut planner call (an input at such a tick, compared at every other), or *neither* (ids, wall
+clock, timing). The inputs: the study's protocol (checked against its SHA-256); the trial's start draw
+(road, alpha, adaptive rule, lanes, speeds, colour, view and the trial's seed), checked against the
+participant's schedule regenerated from the study seed and public id (``simulate``'s trials: against
+the draw from its seed), with the tie-break seed it implies (the trial's seed; ``simulate``: seed + 1);
+the robot's planner mode, safety layer, paper mode's budget and tie-break seed; and per tick the keys
+the participant held (``ticks.keys``, mapped to the human's action by the key rule of
+server/runtime/keys.py; a trial stored without keys, ``simulate``'s, is driven by its stored human
+actions). The replay steps the same world and compares every output of every tick (state, actions,
+rewards, collision flags, the planner's value, exactness, nodes and safety layer, the estimate and the
+robot's alpha) and of the trial (outcome, collision and its cause, success, merge times, rewards,
+duration), reporting the first difference by field: on the world the trial ran in with exact float
+equality (bit for bit); on the other world (``--world kinematic`` for a SUMO trial, or the reverse)
+within the absolute tolerance `CROSS_WORLD_TOLERANCE` (1e-9, in each column's unit), and says so.
 
 One thing is not a function of the record: a budgeted `paper`-mode planner call that stopped at its
 deadline found what the wall clock allowed. Such ticks are stored with ``planner_replayable = False``
 and the tie-break generator's state after the call (``ticks.tiebreak_state``); the replay drives the
-stored robot action there, restores the generator and reports these ticks instead of a difference.
+stored robot action there (feeding the estimate as the call did), restores the generator and reports
+these ticks instead of comparing the search's outputs. Only a budgeted paper-mode trial can have them.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,11 +48,58 @@ from study_protocol.loader import protocol_from_json, protocol_hash
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
 
-# The stored tick's fields the replay compares, in the order a difference is reported.
-STATE_FIELDS: tuple[str, ...] = (
-    "t", "human_y", "human_x", "human_v", "human_lane", "robot_y", "robot_x", "robot_v", "robot_lane",
-    "human_action", "robot_action", "human_reward", "robot_reward", "collision", "world_collision",
-)
+INPUT, OUTPUT, RECORD, NEITHER = "input", "output", "record", "neither"
+
+# Every stored column of `trials`, classified (the order of the outputs is the order a difference is reported in).
+TRIAL_COLUMNS: dict[str, str] = {
+    "id": NEITHER, "participant_id": NEITHER,
+    # the start draw, checked against the schedule (or simulate's draw) and driven
+    "index": INPUT, "practice": INPUT, "road_length_m": INPUT, "alpha": INPUT, "adaptive_rule": INPUT,
+    "seed": INPUT, "robot_colour": INPUT, "human_lane": INPUT, "robot_lane": INPUT, "human_speed_mps": INPUT,
+    "robot_speed_mps": INPUT, "view": INPUT,
+    # the robot's settings
+    "planner_mode": INPUT, "safety": INPUT, "tiebreak_seed": INPUT, "planner_budget_s": INPUT, "world": INPUT,
+    # the trial's result
+    "outcome": OUTPUT, "collision": OUTPUT, "collision_cause": OUTPUT, "human_success": OUTPUT,
+    "robot_success": OUTPUT, "human_merge_time_s": OUTPUT, "robot_merge_time_s": OUTPUT, "human_reward": OUTPUT,
+    "robot_reward": OUTPUT, "duration_s": OUTPUT,
+    "started_at": NEITHER, "ended_at": NEITHER, "node_id": NEITHER,
+}
+
+# Every stored column of `ticks`, classified.
+TICK_COLUMNS: dict[str, str] = {
+    "trial_id": NEITHER, "tick": NEITHER,  # the row's key (the ticks must run 0, 1, 2, ... without a gap)
+    "keys": INPUT,  # the human's action (a trial stored without keys: human_action is its input)
+    "t": OUTPUT, "human_y": OUTPUT, "human_x": OUTPUT, "human_v": OUTPUT, "human_lane": OUTPUT,
+    "robot_y": OUTPUT, "robot_x": OUTPUT, "robot_v": OUTPUT, "robot_lane": OUTPUT,
+    "human_action": OUTPUT, "robot_action": OUTPUT, "human_reward": OUTPUT, "robot_reward": OUTPUT,
+    "collision": OUTPUT, "world_collision": OUTPUT,
+    "planner_value": OUTPUT, "planner_exact": OUTPUT, "planner_nodes": OUTPUT,
+    "safety_override": OUTPUT, "safety_rejected": OUTPUT,
+    "estimate_mean": OUTPUT, "estimate": OUTPUT, "estimate_updated": OUTPUT, "robot_alpha": OUTPUT,
+    "planner_replayable": RECORD, "tiebreak_state": RECORD,
+    "planner_elapsed_ms": NEITHER, "estimator_ms": NEITHER,  # wall-clock timing
+}
+
+TICK_OUTPUTS: tuple[str, ...] = tuple(c for c, kind in TICK_COLUMNS.items() if kind == OUTPUT)
+TICK_RECORD: tuple[str, ...] = tuple(c for c, kind in TICK_COLUMNS.items() if kind == RECORD)
+TRIAL_OUTPUTS: tuple[str, ...] = tuple(c for c, kind in TRIAL_COLUMNS.items() if kind == OUTPUT)
+# What a budget-cut paper-mode call found (wall-clock dependent): not compared at such a tick.
+SEARCH_OUTPUTS: tuple[str, ...] = ("planner_value", "planner_exact", "planner_nodes", "safety_override",
+                                   "safety_rejected")
+# The start draw's columns and the TrialSpec fields they store.
+SPEC_COLUMNS: dict[str, str] = {
+    "index": "index", "practice": "practice", "road_length_m": "road_length_m", "alpha": "alpha",
+    "adaptive_rule": "adaptive", "seed": "seed", "robot_colour": "robot_colour", "human_lane": "human_lane",
+    "robot_lane": "robot_lane", "human_speed_mps": "human_speed_mps", "robot_speed_mps": "robot_speed_mps",
+    "view": "view",
+}
+# Replaying on the other world (SUMO <-> kinematic) compares every float within this absolute tolerance,
+# in each column's own unit (m, m/s, reward, planner value, probability): the worlds agree to rounding
+# (SUMO's positions differ from the pure model's by ~1e-15 m), far below anything a driver could change.
+CROSS_WORLD_TOLERANCE = 1e-9
+# kept for callers of the previous name: the state columns compared
+STATE_FIELDS: tuple[str, ...] = TICK_OUTPUTS
 
 
 class ReplayError(ValueError):
@@ -59,12 +119,16 @@ class StoredTrial:
     outcome: str | None
     ticks: list[dict]  # the stored rows, tick order, as column -> value
     notes: tuple[str, ...] = ()  # what had to be assumed (a trial stored before the replay record)
+    row: dict = field(default_factory=dict)  # the stored `trials` row, column -> value
+    # (source, spec, tie-break seed it implies) the start draw is derived from: the schedule, simulate's draw
+    derived: tuple[tuple[str, TrialSpec, int], ...] = ()
 
 
 @dataclass
 class Difference:
-    tick: int
+    tick: int | None  # None: the trial's own record (its start draw, settings or result)
     fields: list[tuple[str, object, object]]  # (field, stored, replayed)
+    source: str = "replayed"
 
     def text(self) -> str:
         parts = []
@@ -72,8 +136,9 @@ class Difference:
             by = ""
             if isinstance(stored, float) and isinstance(replayed, float):
                 by = f" (by {abs(replayed - stored):.6g})"
-            parts.append(f"{name}: stored {stored!r}, replayed {replayed!r}{by}")
-        return f"differs at tick {self.tick}: " + "; ".join(parts)
+            parts.append(f"{name}: stored {stored!r}, {self.source} {replayed!r}{by}")
+        where = "in the trial's record" if self.tick is None else f"at tick {self.tick}"
+        return f"differs {where}: " + "; ".join(parts)
 
 
 @dataclass
@@ -84,14 +149,22 @@ class ReplayReport:
     difference: Difference | None = None
     not_replayable: list[int] = field(default_factory=list)  # ticks whose paper-mode call hit its deadline
     notes: list[str] = field(default_factory=list)
+    tolerance: float = 0.0  # 0: bit for bit; else the absolute tolerance of a replay on the other world
+    largest_deviation: float = 0.0  # the largest float difference seen within the tolerance
 
     @property
     def identical(self) -> bool:
         return self.difference is None
 
     def text(self) -> str:
-        lines = [self.difference.text() if self.difference is not None else "identical"]
-        lines.append(f"trial {self.trial_id}, {self.ticks_compared} ticks compared, {self.world} world")
+        if self.difference is not None:
+            first = self.difference.text()
+        elif self.tolerance > 0:
+            first = (f"identical within {self.tolerance:g} (another world than the trial's; the largest "
+                     f"difference {self.largest_deviation:.3g})")
+        else:
+            first = "identical"
+        lines = [first, f"trial {self.trial_id}, {self.ticks_compared} ticks compared, {self.world} world"]
         if self.not_replayable:
             shown = ", ".join(str(k) for k in self.not_replayable[:10])
             more = f" and {len(self.not_replayable) - 10} more" if len(self.not_replayable) > 10 else ""
@@ -99,6 +172,38 @@ class ReplayReport:
                          f"stopped at its time budget, so the stored robot action was driven (ticks {shown}{more})")
         lines.extend(self.notes)
         return "\n".join(lines)
+
+
+def _derivations(s, trial: Trial, study: Study, protocol: Protocol) -> list[tuple[str, TrialSpec, int]]:
+    """Where the trial's start draw comes from: the participant's schedule (live and virtual trials:
+    the robot's tie-break seed is the trial's seed) and `simulate`'s draw from the study seed (one
+    trial, index 0, a road and alpha of the protocol; tie-break seed = seed + 1)."""
+    import dataclasses
+
+    import numpy as np
+
+    from server.db import queries
+    from server.runtime.headless import ROBOT_SEED_OFFSET
+    from study_protocol.schedule import draw_trial
+    from study_protocol.schema import Condition
+
+    out: list[tuple[str, TrialSpec, int]] = []
+    schedule = queries.schedule_of(trial.participant)
+    if trial.index < len(schedule):
+        spec = schedule[trial.index]
+        out.append(("from the schedule", spec, spec.seed))
+    c = protocol.conditions
+    if trial.index == 0 and trial.adaptive_rule is None and trial.road_length_m in c.road_lengths_m \
+            and trial.alpha in c.alphas:  # simulate's --road and --alpha are the protocol's
+        try:
+            spec = draw_trial(protocol, np.random.default_rng(int(study.seed)), 0, False,
+                              Condition(road_length_m=trial.road_length_m, alpha=trial.alpha))
+        except ValueError:
+            pass
+        else:
+            spec = dataclasses.replace(spec, seed=int(study.seed))
+            out.append(("from simulate's draw", spec, spec.seed + ROBOT_SEED_OFFSET))
+    return out
 
 
 def load_stored(db: Database, trial_id: int) -> StoredTrial:
@@ -127,38 +232,105 @@ def load_stored(db: Database, trial_id: int) -> StoredTrial:
                          robot_lane=trial.robot_lane, human_speed_mps=trial.human_speed_mps,
                          robot_speed_mps=trial.robot_speed_mps, robot_colour=trial.robot_colour,
                          adaptive=trial.adaptive_rule, view=trial.view)
+        row = {c.name: getattr(trial, Trial.__mapper__.get_property_by_column(c).key)
+               for c in Trial.__table__.columns}
         cols = [c.name for c in TickRow.__table__.columns]
         rows = [dict(zip(cols, r, strict=True)) for r in s.execute(
             select(*TickRow.__table__.columns).where(TickRow.trial_id == trial_id).order_by(TickRow.tick))]
         return StoredTrial(trial_id=trial.id, protocol=protocol, spec=spec, world=trial.world,
                            planner_mode=trial.planner_mode, safety=trial.safety or "none", tiebreak_seed=int(seed),
-                           planner_budget_s=budget, outcome=trial.outcome, ticks=rows, notes=tuple(notes))
+                           planner_budget_s=budget, outcome=trial.outcome, ticks=rows, notes=tuple(notes),
+                           row=row, derived=tuple(_derivations(s, trial, study, protocol)))
 
 
-def _replayed(tick: Tick) -> dict:
-    row: dict = {"t": tick.t}
-    for agent in (HUMAN, ROBOT):
-        car = getattr(tick, agent)
-        row[f"{agent}_y"], row[f"{agent}_x"], row[f"{agent}_v"] = (None, None, None) if car is None else car
-        row[f"{agent}_lane"] = getattr(tick, f"{agent}_lane")
-        row[f"{agent}_action"] = getattr(tick, f"{agent}_action")
-        row[f"{agent}_reward"] = getattr(tick, f"{agent}_reward")
-    row["collision"], row["world_collision"] = tick.collision, tick.world_collision
-    return row
+class _Compare:
+    """Value comparison: exact (tolerance 0, NaN equal to NaN), or floats within an absolute tolerance;
+    remembers the largest float difference it let through."""
+
+    def __init__(self, tolerance: float):
+        self.tolerance = tolerance
+        self.largest = 0.0
+
+    def same(self, a, b) -> bool:
+        if a is None or b is None:
+            return a is None and b is None
+        if isinstance(a, bool) or isinstance(b, bool) or not isinstance(a, int | float) \
+                or not isinstance(b, int | float):
+            return a == b
+        if not (isinstance(a, float) or isinstance(b, float)):
+            return a == b
+        x, y = float(a), float(b)
+        if math.isnan(x) or math.isnan(y):
+            return math.isnan(x) and math.isnan(y)
+        if x == y:
+            return True
+        d = abs(x - y)
+        if d <= self.tolerance:
+            self.largest = max(self.largest, d)
+            return True
+        return False
+
+    def same_field(self, name: str, a, b) -> bool:
+        if name == "estimate" and a is not None and b is not None:  # a JSON list of probabilities
+            try:
+                xs, ys = json.loads(a), json.loads(b)
+            except (TypeError, ValueError):
+                return a == b
+            return (isinstance(xs, list) and isinstance(ys, list) and len(xs) == len(ys)
+                    and all(self.same(x, y) for x, y in zip(xs, ys, strict=True)))
+        return self.same(a, b)
 
 
-def _same(a, b) -> bool:
-    if a is None or b is None:
-        return a is None and b is None
-    if isinstance(a, float) or isinstance(b, float):
-        return float(a) == float(b) or (math.isnan(float(a)) and math.isnan(float(b)))
-    return a == b
+def _replayed_row(trial_id: int, tick: Tick) -> dict:
+    from server.db.queries import tick_row
+
+    return tick_row(trial_id, tick)
 
 
-def _compare(k: int, stored: dict, tick: Tick) -> Difference | None:
-    replayed = _replayed(tick)
-    diffs = [(f, stored[f], replayed[f]) for f in STATE_FIELDS if not _same(stored[f], replayed[f])]
-    return Difference(k, diffs) if diffs else None
+def _diff(cmp: _Compare, stored: dict, replayed: dict, names) -> list[tuple[str, object, object]]:
+    return [(f, stored.get(f), replayed.get(f)) for f in names if not cmp.same_field(f, stored.get(f), replayed.get(f))]
+
+
+def _trial_outputs(result) -> dict:
+    """The `trials` columns of a result, as queries.finish_trial stores them."""
+    return dict(outcome=result.outcome, collision=bool(result.collision), collision_cause=result.collision_cause,
+                human_success=bool(result.human.success), robot_success=bool(result.robot.success),
+                human_merge_time_s=None if result.human.merge_time_s is None else float(result.human.merge_time_s),
+                robot_merge_time_s=None if result.robot.merge_time_s is None else float(result.robot.merge_time_s),
+                human_reward=float(result.human.reward), robot_reward=float(result.robot.reward),
+                duration_s=float(result.duration_s))
+
+
+def _check_start(stored: StoredTrial) -> Difference | None:
+    """The stored start draw (and the tie-break seed) against what its seeds derive; None when one
+    derivation gives every field, else the difference from the closest one."""
+    if not stored.derived:
+        return None
+    exact = _Compare(0.0)
+    best: Difference | None = None
+    for source, spec, tiebreak in stored.derived:
+        fields = [(col, stored.row.get(col), getattr(spec, attr)) for col, attr in SPEC_COLUMNS.items()
+                  if not exact.same(stored.row.get(col), getattr(spec, attr))]
+        if stored.row.get("tiebreak_seed") is not None and stored.row["tiebreak_seed"] != tiebreak:
+            fields.append(("tiebreak_seed", stored.row["tiebreak_seed"], tiebreak))
+        if not fields:
+            return None
+        if best is None or len(fields) < len(best.fields):
+            best = Difference(None, fields, source=source)
+    return best
+
+
+_KEY_NAMES = ("up", "down", "left", "right")
+
+
+def _from_keys(label: str | None) -> Action | None:
+    """The human's action from a stored keys label (server/runtime/keys.py); None: not a keys label."""
+    from server.runtime.keys import action_from_keys
+
+    held = [k for k in (label or "").split("+") if k]
+    if any(k not in _KEY_NAMES for k in held) or len(set(held)) != len(held):
+        return None
+    return action_from_keys(**{k: k in held for k in _KEY_NAMES})
 
 
 def _action(label: str | None) -> Action | None:
@@ -166,33 +338,47 @@ def _action(label: str | None) -> Action | None:
 
 
 def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
-    """Re-run the stored trial in `world` (default: the world it ran in) and compare it tick by tick."""
+    """Re-run the stored trial in `world` (default: the world it ran in) and compare it tick by tick:
+    bit for bit on its own world, within `CROSS_WORLD_TOLERANCE` on the other."""
     from server.planning.robot import PlannerRobot
 
     kind = world or stored.world
-    report = ReplayReport(stored.trial_id, kind, 0, notes=list(stored.notes))
+    tolerance = 0.0 if kind == stored.world else CROSS_WORLD_TOLERANCE
+    cmp = _Compare(tolerance)
+    report = ReplayReport(stored.trial_id, kind, 0, notes=list(stored.notes), tolerance=tolerance)
+    report.difference = _check_start(stored)
+    if report.difference is not None:
+        return report
     if not stored.ticks:
         report.notes.append("note: the trial has no stored tick; nothing to compare")
         return report
     protocol = stored.protocol
+    rows = stored.ticks
+    cut_ticks = [r["tick"] for r in rows if r["planner_replayable"] is False]
+    if cut_ticks and not (stored.planner_mode == "paper" and stored.planner_budget_s is not None):
+        report.difference = Difference(cut_ticks[0], [("planner_replayable", False, "True: only a budgeted "
+                                                       "paper-mode call can stop at its deadline")])
+        return report
     model = TaskModel.from_protocol(protocol)
     # No deadline in the replay: a paper-mode call that finished within its budget is the same search as
     # one without a deadline, so the replay does not depend on this machine's speed; the calls that did
     # stop at their deadline are driven from the record below.
     robot = PlannerRobot(protocol, stored.spec.alpha, mode=stored.planner_mode, budget_s=math.inf,
                          safety_mode=stored.safety, adaptive=stored.spec.condition.adaptive)
-    if stored.planner_mode == "paper" and all(r["planner_replayable"] is None for r in stored.ticks[1:]):
+    if stored.planner_mode == "paper" and all(r["planner_replayable"] is None for r in rows[1:]):
         report.notes.append("note: a paper-mode trial stored before calls cut by their budget were recorded: "
                             "a difference may be the time budget's, not the record's")
+    by_keys = any(r["keys"] for r in rows)  # else a trial stored without keys (simulate): its actions drive
     robot.reset(stored.tiebreak_seed)
     with make_world(kind, model, protocol) as w:
         trial = SimTrial(protocol, stored.spec, w, model)
-        rows = stored.ticks
         if rows[0]["tick"] != 0 or any(r["tick"] != i for i, r in enumerate(rows)):
             missing = next(i for i, r in enumerate(rows) if r["tick"] != i)
             report.difference = Difference(missing, [("tick", rows[missing]["tick"], missing)])
             return report
-        report.difference = _compare(0, rows[0], trial.start())
+        first = trial.start()
+        diffs = _diff(cmp, rows[0], _replayed_row(stored.trial_id, first), TICK_OUTPUTS + TICK_RECORD)
+        report.difference = Difference(0, diffs) if diffs else None
         report.ticks_compared = 1
         lost_state = False
         for row in rows[1:]:
@@ -202,11 +388,23 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
             if trial.done:
                 report.difference = Difference(k, [("tick", k, f"none: the replayed trial ended at tick {k - 1}")])
                 return report
-            human = _action(row["human_action"]) if trial.on_road(HUMAN) else None
-            robot_action = None
+            human = None
+            if trial.on_road(HUMAN):
+                if by_keys:
+                    human = _from_keys(row["keys"])
+                    if human is None:
+                        report.difference = Difference(k, [("keys", row["keys"], "not a label of held keys")])
+                        return report
+                else:
+                    human = _action(row["human_action"])
+            robot_action, info, cut = None, None, False
             if trial.on_road(ROBOT):
                 if row["planner_replayable"] is False:
-                    # the call found what its deadline allowed: drive what it chose, go on from its generator
+                    # the call found what its deadline allowed: the estimate fed as the call fed it, the
+                    # stored action driven, the generator's state after the call restored
+                    cut = True
+                    info = {**robot._estimate(trial.observation(ROBOT)), "replayable": False,
+                            "tiebreak_state": row["tiebreak_state"]}
                     robot_action = _action(row["robot_action"])
                     if row["tiebreak_state"]:
                         robot.set_tiebreak_state(row["tiebreak_state"])
@@ -215,18 +413,24 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
                         report.notes.append(f"note: tick {k} has no stored tie-break state; later ties may differ")
                     report.not_replayable.append(k)
                 else:
-                    robot_action = robot.act(trial.observation(ROBOT)).action
-            report.difference = _compare(k, row, trial.step(human, robot_action))
+                    decision = robot.act(trial.observation(ROBOT))
+                    robot_action, info = decision.action, decision.info
+            tick = trial.step(human, robot_action, keys=row["keys"] or "", planner=info)
+            names = [f for f in TICK_OUTPUTS if not (cut and f in SEARCH_OUTPUTS)] + ([] if cut else list(TICK_RECORD))
+            diffs = _diff(cmp, row, _replayed_row(stored.trial_id, tick), names)
+            report.difference = Difference(k, diffs) if diffs else None
             report.ticks_compared += 1
         if report.difference is None and not trial.done and stored.outcome != "aborted":
             report.difference = Difference(len(rows), [("tick", f"none: the stored trial ended ({stored.outcome})",
                                                          "the replayed trial goes on")])
         elif report.difference is None and trial.done and stored.outcome not in (None, "aborted"):
-            outcome = trial.result().outcome
-            if outcome != stored.outcome:
-                report.difference = Difference(len(rows) - 1, [("outcome", stored.outcome, outcome)])
+            replayed = _trial_outputs(trial.result())
+            diffs = _diff(cmp, stored.row, replayed, TRIAL_OUTPUTS)
+            if diffs:
+                report.difference = Difference(None, diffs)
         if stored.outcome == "aborted":
             report.notes.append("note: the trial was aborted; its stored ticks were compared")
+    report.largest_deviation = cmp.largest
     return report
 
 

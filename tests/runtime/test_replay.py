@@ -18,6 +18,7 @@ from server.bots.virtual import HumanSpec, run_virtual_study
 from server.db import Database
 from server.db.models import Tick, Trial
 from server.runtime.replay import load_stored, replay
+from server.sim.model import TaskModel
 from tests.integration.live_server import quick_protocol
 
 REPO = Path(__file__).resolve().parents[2]
@@ -219,3 +220,217 @@ def test_an_adaptive_robots_trial_replays_identically(tmp_path):
         assert report.ticks_compared > 10
     finally:
         db.dispose()
+
+
+# --- every stored input used, every stored output compared (issue 23) ---------------------------
+def test_every_stored_column_is_classified():
+    """A new column of `trials` or `ticks` must be declared an input, an output or neither before the
+    replay can claim to check a trial."""
+    from server.runtime import replay as r
+
+    kinds = {r.INPUT, r.OUTPUT, r.RECORD, r.NEITHER}
+    assert set(r.TRIAL_COLUMNS) == {c.name for c in Trial.__table__.columns}
+    assert set(r.TICK_COLUMNS) == {c.name for c in Tick.__table__.columns}
+    assert set(r.TRIAL_COLUMNS.values()) <= kinds and set(r.TICK_COLUMNS.values()) <= kinds
+    assert set(r.SPEC_COLUMNS) == {c for c, k in r.TRIAL_COLUMNS.items() if k == r.INPUT} - {
+        "planner_mode", "safety", "tiebreak_seed", "planner_budget_s", "world"}
+
+
+@pytest.fixture(scope="module")
+def virtual(tmp_path_factory):
+    """A virtual study's two trials (kinematic world: driven by recorded keys), and one `simulate`
+    trial on SUMO (driven by its recorded actions), in one database file each: (url, ids)."""
+    tmp = tmp_path_factory.mktemp("replay-virtual")
+    url = f"sqlite:///{tmp / 'virtual.sqlite'}"
+    run_virtual_study(url, small_protocol(), participants=1, human=HumanSpec("gap"), world="kinematic", seed=6,
+                      jobs=1)
+    ids = trial_ids(url)
+    assert len(ids) == 2
+    return url, ids
+
+
+def tampered(url: str, tmp_path: Path, sql: str, **params) -> str:
+    """A copy of the database with one raw SQL statement applied to it."""
+    import sqlite3
+
+    copy = tmp_path / f"tampered-{len(list(tmp_path.iterdir()))}.sqlite"
+    copy.write_bytes(Path(url.removeprefix("sqlite:///")).read_bytes())
+    conn = sqlite3.connect(copy)
+    with conn:
+        changed = conn.execute(sql, params).rowcount
+    conn.close()
+    assert changed == 1, (sql, params)
+    return f"sqlite:///{copy}"
+
+
+def _report(url: str, trial_id: int, world: str | None = None):
+    db = Database(url)
+    try:
+        return replay(load_stored(db, trial_id), world)
+    finally:
+        db.dispose()
+
+
+def _rows(url: str, trial_id: int) -> list[dict]:
+    db = Database(url)
+    try:
+        return load_stored(db, trial_id).ticks
+    finally:
+        db.dispose()
+
+
+def _changed(value):
+    """A stored value changed as little as its type allows."""
+    import math
+
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, float):
+        return math.nextafter(value, math.inf)
+    if isinstance(value, int):
+        return value + 1
+    if isinstance(value, str) and value.startswith("["):  # the posterior, a JSON list
+        probs = json.loads(value)
+        probs[0] = math.nextafter(probs[0], math.inf)
+        return json.dumps(probs)
+    return {"stay": "left", "left": "stay"}.get(value, value + "+x")
+
+
+@pytest.mark.parametrize("column", ["planner_value", "planner_exact", "planner_nodes", "safety_override",
+                                    "safety_rejected", "estimate_mean", "estimate", "estimate_updated",
+                                    "robot_alpha", "robot_action", "human_action", "human_reward", "robot_v",
+                                    "world_collision", "t", "planner_replayable"])
+def test_each_tick_output_changed_is_found_by_field(virtual, tmp_path, column):
+    url, ids = virtual
+    rows = _rows(url, ids[1])
+    k = next(r["tick"] for r in rows[3:] if r[column] is not None)
+    new = _changed(rows[k][column])
+    turl = tampered(url, tmp_path, f"UPDATE ticks SET {column} = :v WHERE trial_id = :t AND tick = :k",
+                    v=new, t=ids[1], k=k)
+    report = _report(turl, ids[1])
+    assert not report.identical and report.difference.tick == k, report.text()
+    assert [f for f, *_ in report.difference.fields] == [column], report.text()
+    assert report.difference.fields[0][1] == new
+    code, out, _ = run_cli("replay", "--db", turl, "--trial", str(ids[1]))
+    assert code == 1 and out.startswith(f"differs at tick {k}: {column}: stored ")
+
+
+def test_changed_keys_drive_the_replay(virtual, tmp_path):
+    """The participant's keys are the human's input: keys that map to another (allowed) action change the
+    replayed drive at that tick, and a label that is not of held keys is reported."""
+    from server.runtime.keys import action_from_keys
+    from server.sim.model import CarState
+
+    url, ids = virtual
+    rows = _rows(url, ids[1])
+    model = TaskModel.from_protocol(small_protocol())
+    for k in range(3, len(rows)):
+        before, row = rows[k - 1], rows[k]
+        if row["human_action"] is None:
+            continue
+        car = CarState(before["human_y"], before["human_x"], before["human_v"])
+        for label in ("up", "down", "left", "right", ""):
+            held = {n: n in label.split("+") for n in ("up", "down", "left", "right")}
+            action = action_from_keys(**held)
+            if action.label != row["human_action"] and model.is_allowed(car, action):
+                break
+        else:
+            continue
+        break
+    else:
+        pytest.fail("no tick where other keys give another allowed action")
+    turl = tampered(url, tmp_path, "UPDATE ticks SET keys = :v WHERE trial_id = :t AND tick = :k",
+                    v=label, t=ids[1], k=k)
+    report = _report(turl, ids[1])
+    assert not report.identical and report.difference.tick == k, report.text()
+    assert "human_action" in [f for f, *_ in report.difference.fields]
+    turl = tampered(url, tmp_path, "UPDATE ticks SET keys = 'up+jump' WHERE trial_id = :t AND tick = :k",
+                    t=ids[1], k=k)
+    report = _report(turl, ids[1])
+    assert report.difference.tick == k and report.difference.fields[0][0] == "keys"
+
+
+def test_keys_added_to_a_trial_stored_without_keys_are_found(simulated, tmp_path):
+    url, ids, _ = simulated
+    rows = _rows(url, ids["kinematic"])
+    assert not any(r["keys"] for r in rows)  # simulate drives the human's actions, no keys
+    k = next(r["tick"] for r in rows[2:] if r["human_action"] not in (None, "stay"))
+    turl = tampered(url, tmp_path, "UPDATE ticks SET keys = 'down' WHERE trial_id = :t AND tick = :k",
+                    t=ids["kinematic"], k=k)
+    assert not _report(turl, ids["kinematic"]).identical
+
+
+@pytest.mark.parametrize("column", ["seed", "tiebreak_seed", "human_speed_mps", "robot_speed_mps", "robot_colour",
+                                    "human_lane", "practice", "view", "road_length_m"])
+def test_a_changed_start_draw_is_found(virtual, simulated, tmp_path, column):
+    """The start draw is derived from the seeds (the schedule; simulate's draw): a changed seed (or any
+    drawn field) is a difference of the trial's record, exit 1, even where nothing else would tell."""
+    for url, tid in ((virtual[0], virtual[1][1]), (simulated[0], simulated[1]["sumo"])):
+        db = Database(url)
+        with db.session() as s:
+            old = getattr(s.get(Trial, tid), column)
+        db.dispose()
+        new = {"robot_colour": "#123456", "view": "first-person", "human_lane": 1 - old if column == "human_lane"
+               else None}.get(column) or _changed(old)
+        turl = tampered(url, tmp_path, f"UPDATE trials SET {column} = :v WHERE id = :t", v=new, t=tid)
+        report = _report(turl, tid)
+        assert not report.identical and report.difference.tick is None, report.text()
+        assert column in [f for f, *_ in report.difference.fields], report.text()
+        code, out, _ = run_cli("replay", "--db", turl, "--trial", str(tid))
+        assert code == 1 and out.startswith("differs in the trial's record: ") and f"{column}: stored " in out
+
+
+@pytest.mark.parametrize("column", ["outcome", "collision", "collision_cause", "human_success", "robot_success",
+                                    "human_merge_time_s", "robot_merge_time_s", "human_reward", "robot_reward",
+                                    "duration_s"])
+def test_a_changed_trial_result_is_found(virtual, tmp_path, column):
+    url, ids = virtual
+    db = Database(url)
+    with db.session() as s:
+        trial = s.get(Trial, ids[1])
+        old = getattr(trial, column)
+        assert trial.outcome != "collision"
+    db.dispose()
+    new = {"outcome": "timeout" if old != "timeout" else "completed", "collision_cause": "robot"}.get(column)
+    if new is None:
+        new = 1.5 if old is None else _changed(old)
+    turl = tampered(url, tmp_path, f"UPDATE trials SET {column} = :v WHERE id = :t", v=new, t=ids[1])
+    report = _report(turl, ids[1])
+    assert not report.identical and report.difference.tick is None, report.text()
+    assert [f for f, *_ in report.difference.fields] == [column], report.text()
+
+
+def test_a_cut_call_claimed_in_an_exact_trial_is_found(virtual, tmp_path):
+    """Only a budgeted paper-mode call can be driven from the record: an exact trial's tick marked as cut
+    (to drive a changed robot action unchecked) is a difference."""
+    url, ids = virtual
+    k = 5
+    turl = tampered(url, tmp_path, "UPDATE ticks SET planner_replayable = 0, robot_action = 'stay' "
+                    "WHERE trial_id = :t AND tick = :k", t=ids[1], k=k)
+    report = _report(turl, ids[1])
+    assert not report.identical and report.difference.tick == k
+    assert report.difference.fields[0][0] == "planner_replayable"
+
+
+def test_the_other_world_is_compared_within_the_stated_tolerance(simulated, tmp_path):
+    """A SUMO trial replayed on the kinematic world agrees to rounding (SUMO's floats differ by ~1e-15):
+    'identical within 1e-09', exit 0; a change above the tolerance is still found."""
+    from server.runtime.replay import CROSS_WORLD_TOLERANCE
+
+    url, ids, _ = simulated
+    code, out, err = run_cli("replay", "--db", url, "--trial", str(ids["sumo"]), "--world", "kinematic")
+    assert code == 0, out + err
+    assert out.splitlines()[0].startswith(f"identical within {CROSS_WORLD_TOLERANCE:g} ")
+    report = _report(url, ids["sumo"], "kinematic")
+    assert report.identical and 0 < report.largest_deviation <= CROSS_WORLD_TOLERANCE
+    # on its own world the same trial is identical bit for bit
+    own = _report(url, ids["sumo"])
+    assert own.identical and own.tolerance == 0 and own.text().splitlines()[0] == "identical"
+    rows = _rows(url, ids["sumo"])
+    k = len(rows) // 2
+    turl = tampered(url, tmp_path, "UPDATE ticks SET robot_y = robot_y + :d WHERE trial_id = :t AND tick = :k",
+                    d=10 * CROSS_WORLD_TOLERANCE, t=ids["sumo"], k=k)
+    report = _report(turl, ids["sumo"], "kinematic")
+    assert not report.identical and report.difference.tick == k
+    assert [f for f, *_ in report.difference.fields] == ["robot_y"]
+    assert _report(turl, ids["sumo"], "kinematic").text().startswith(f"differs at tick {k}: robot_y")
