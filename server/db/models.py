@@ -406,5 +406,8 @@ class LiveSession(Base):
     lateness_mean_ms: Mapped[float | None] = mapped_column(Double)
     lateness_max_ms: Mapped[float | None] = mapped_column(Double)
     lateness_samples: Mapped[int] = mapped_column(Integer, default=0)
+    # of those samples, the ticks that started a whole tick or more late (migration 0011)
+    lateness_missed: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    store_backlog: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # ticks not stored yet
     started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

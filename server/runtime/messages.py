@@ -71,6 +71,7 @@ class Frame:
     lateness_ms: float  # actual minus scheduled start of this tick
     # the robot's estimate of the participant's selfishness (mean, posterior, grid): for spectators only
     estimate: dict | None = None
+    store_backlog: int = 0  # the worker's ticks not stored yet (its writer's backlog), for the node's load
 
 
 @dataclass(frozen=True)

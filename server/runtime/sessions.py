@@ -68,6 +68,7 @@ class LiveTrial:
     stop_close: tuple[int, str] | None = None  # the close code and reason of a stop (withdrawal)
     remote_watchers: dict = field(default_factory=dict)  # node id -> monotonic time its watch lapses
     phase_slot: int = 0  # which of the node's PHASE_SLOTS this drive's ticks fall in
+    store_backlog: int = 0  # the worker's ticks not stored yet, as of its last frame (server/runtime/nodes.py)
 
     def hello(self, resumed: bool) -> dict:
         p, s = self.protocol, self.spec
@@ -307,6 +308,7 @@ class SessionManager:
             if isinstance(msg, m.Frame):
                 lt.last_frame, lt.last_estimate = msg.data, msg.estimate
                 lt.lateness_ms.append(msg.lateness_ms)
+                lt.store_backlog = msg.store_backlog
                 if msg.data["tick"] > 0:
                     self.timing.add(msg.lateness_ms, lt.protocol.dynamics.dt_s)
                 if msg.data["tick"] > 0 and lt.state == "countdown":

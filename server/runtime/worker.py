@@ -8,8 +8,11 @@ libsumo holds one simulation per process, so each running trial has a worker pro
   4. append the tick to the trial's record; send a frame to the relay
   5. hand the tick to the worker's writer thread (TickWriter), which stores it within a second
 Ticks are scheduled on a fixed grid (start + k * dt) so lateness never accumulates into drift. The
-loop never waits on the database: a busy database delays the writer, not the drive. Ticks unstored
-for longer than STORE_BOUND_S stop the drive (stored as aborted once the database answers); the
+loop never waits on the database: a busy database delays the writer, not the drive. The store is
+bounded by the writer's progress (StoreProgress), not by wall time: the drive stops (stored as aborted
+once the database answers) only when the writer has stored no tick over STORE_BOUND_S of the drive
+while it had ticks to store, or when more than STORE_BACKLOG_TICKS ticks wait for it. A starved
+machine (the worker and its writer scheduled rarely) makes both slow, not the drive's end. The
 trial's end is stored, with the participant's next step, before it is reported.
 """
 
@@ -32,9 +35,14 @@ from study_protocol.loader import protocol_from_json, protocol_hash
 log = logging.getLogger("merge_study.worker")
 
 FLUSH_EVERY_S = 1.0
-# A drive stops (stored as aborted) when its oldest unstored tick is this old: the database has been
-# unavailable far longer than a lock or a fail-over should take [s]
+# A drive stops (stored as aborted) when the writer has stored no tick over this much of the drive's
+# running time while it had ticks to store: the database has been unavailable far longer than a lock
+# or a fail-over should take [s]. Time the worker process did not run (a starved or stopped process)
+# does not count: each tick adds at most one tick's length (StoreProgress).
 STORE_BOUND_S = float(os.environ.get("MERGE_STUDY_STORE_BOUND_S", "10"))
+# ... or when this many ticks wait to be stored (the writer makes progress but falls ever further behind;
+# 300 ticks are 60 s of drive at 5 Hz, what a fault could lose at most)
+STORE_BACKLOG_TICKS = int(os.environ.get("MERGE_STUDY_STORE_BACKLOG_TICKS", "300"))
 # How long a worker waits for the database to store a trial's end before it gives the trial up [s]
 END_BOUND_S = float(os.environ.get("MERGE_STUDY_END_BOUND_S", "120"))
 RETRY_S = 0.5
@@ -112,6 +120,8 @@ class TickWriter:
         self._now = False
         self._busy = False
         self._closed = False
+        self._inflight_n = 0  # ticks in the batch being stored now
+        self.stored = 0  # ticks stored so far (the writer's progress)
         self.failures = 0
         self._thread = threading.Thread(target=self._run, name="tick-writer", daemon=True)
         self._thread.start()
@@ -124,6 +134,11 @@ class TickWriter:
         with self._cv:
             self._now = True
             self._cv.notify()
+
+    def backlog(self) -> int:
+        """Ticks handed over and not stored yet (those being stored now included)."""
+        with self._cv:
+            return len(self._ticks) + self._inflight_n
 
     def backlog_s(self) -> float:
         """How long the oldest tick handed over has waited to be stored (0 when all are stored)."""
@@ -192,6 +207,7 @@ class TickWriter:
                 ends, self._ends = self._ends, []
                 self._now, self._busy = False, True
                 self._inflight = ticks[0][2] if ticks else None
+                self._inflight_n = len(ticks)
             last = time.monotonic()
             try:
                 by_trial: dict[int, list[Tick]] = {}
@@ -209,7 +225,7 @@ class TickWriter:
                 with self._cv:
                     self._ticks[:0] = ticks
                     self._ends[:0] = ends
-                    self._busy, self._inflight = False, None
+                    self._busy, self._inflight, self._inflight_n = False, None, 0
                 time.sleep(RETRY_S)
                 continue
             except Exception as exc:  # not the database's state but the request: never retried as is
@@ -219,14 +235,47 @@ class TickWriter:
                         self._ticks[:0] = ticks
                         for *_, done in ends:
                             self._refused[done] = f"{type(exc).__name__}: {exc}"
-                    self._busy, self._inflight = False, None
+                    self._busy, self._inflight, self._inflight_n = False, None, 0
                 for *_, done in ends:
                     done.set()
                 continue
             with self._cv:
-                self._busy, self._inflight = False, None
+                self._busy, self._inflight, self._inflight_n = False, None, 0
+                self.stored += len(ticks)
             for *_, done in ends:
                 done.set()
+
+
+class StoreProgress:
+    """The drive's bound on its storage, by the writer's progress: `check(now)` after every tick says
+    whether the drive must stop. The stall clock runs only while ticks wait to be stored and the writer
+    stores none; it is reset by every stored tick; and each check adds at most one tick's length `dt_s`,
+    so time the worker process was not scheduled (a machine starved of CPU, a stopped process) is not
+    counted against the writer, which could not run either. The drive stops when the stall reaches
+    `bound_s`, or when more than `backlog_ticks` ticks wait (progress too slow ever to catch up)."""
+
+    def __init__(self, writer: TickWriter, dt_s: float, bound_s: float = STORE_BOUND_S,
+                 backlog_ticks: int = STORE_BACKLOG_TICKS):
+        self.writer, self.dt_s, self.bound_s, self.backlog_ticks = writer, dt_s, bound_s, backlog_ticks
+        self.stall_s = 0.0
+        self.backlog = 0
+        self._stored = writer.stored
+        self._last: float | None = None
+
+    def check(self, now: float) -> str | None:
+        """None while the drive may go on; else why it must stop."""
+        stored, self.backlog = self.writer.stored, self.writer.backlog()
+        step = 0.0 if self._last is None else min(max(now - self._last, 0.0), self.dt_s)
+        self._last = now
+        if stored != self._stored or self.backlog == 0:
+            self._stored, self.stall_s = stored, 0.0
+        else:
+            self.stall_s += step
+        if self.stall_s >= self.bound_s:
+            return f"the database stored no tick for {self.bound_s:g} s of the drive"
+        if self.backlog > self.backlog_ticks:
+            return f"{self.backlog} ticks wait to be stored (more than {self.backlog_ticks})"
+        return None
 
 
 class _Aborted(Exception):
@@ -234,7 +283,7 @@ class _Aborted(Exception):
 
 
 class _StorageStalled(Exception):
-    pass
+    """The store's bound (StoreProgress) was reached; the message says which."""
 
 
 class _Stopped(Exception):
@@ -327,6 +376,7 @@ class SessionWorker:
         self.conn.send(m.Frame(cmd.trial_id, frame_data(model, first, spec.robot_goal, spec.road_length_m), 0.0))
         lateness: list[float] = []
         planner_ms: list[float] = []
+        store = StoreProgress(self.writer, model.dt)
 
         try:
             self._countdown(cmd.trial_id, protocol.trial.countdown_s)
@@ -353,18 +403,18 @@ class SessionWorker:
                 tick = trial.step(human_action if trial.on_road(HUMAN) else None, robot_action,
                                   keys=keys, planner=info)
                 self.writer.add(cmd.trial_id, tick)  # never waits on the database
+                stalled = store.check(time.monotonic())
                 self.conn.send(m.Frame(cmd.trial_id, frame_data(model, tick, spec.robot_goal,
                                                                  spec.road_length_m), late_ms,
-                                       estimate_data(protocol, info)))
-                if self.writer.backlog_s() > STORE_BOUND_S:
-                    raise _StorageStalled()
+                                       estimate_data(protocol, info), store_backlog=store.backlog))
+                if stalled is not None:
+                    raise _StorageStalled(stalled)
             result = trial.result()
             self._store_end(cmd.trial_id, result)
             self.conn.send(m.TrialEnded(cmd.trial_id, result.outcome, result.as_dict(),
                                         _stats(lateness, planner_ms)))
         except (_Aborted, _StorageStalled) as exc:
-            reason = (f"the database stored no tick for {STORE_BOUND_S:g} s"
-                      if isinstance(exc, _StorageStalled) else str(exc))
+            reason = str(exc)
             if isinstance(exc, _StorageStalled):
                 log.error("trial %s stopped: %s", cmd.trial_id, reason)
             self._store_end(cmd.trial_id, None, outcome="aborted", reason=reason)

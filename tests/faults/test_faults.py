@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import time
 
+import httpx
 import pytest
 
 from tests.faults.conftest import BACKENDS
@@ -291,3 +292,124 @@ def test_database_unavailable_past_the_bound(make_server, backend):
     assert not after, f"frames after the drive stopped: {after}"
     assert srv.step_of(token) == ("trial", 1)
     _stored(srv, "database unavailable past the bound", token=token, trial_index=0, upto=d.last_tick)
+
+
+class _Starver:
+    """Starves the session workers (no fault in the database): SIGSTOP them for `stop_s`, SIGCONT for
+    `run_s`, `cycles` times, in a thread; the workers always continued at the end."""
+
+    def __init__(self, srv: FaultServer, *, stop_s: float, run_s: float, cycles: int):
+        import threading
+
+        self.srv, self.stop_s, self.run_s, self.cycles = srv, stop_s, run_s, cycles
+        self.done = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _signal(self, pids, sig) -> None:
+        import os
+
+        for pid in pids:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def _run(self) -> None:
+        import signal
+
+        try:
+            for _ in range(self.cycles):
+                pids = self.srv.workers()
+                self._signal(pids, signal.SIGSTOP)
+                try:
+                    time.sleep(self.stop_s)
+                finally:
+                    self._signal(pids, signal.SIGCONT)
+                time.sleep(self.run_s)
+        finally:
+            self.done.set()
+
+    def __enter__(self) -> _Starver:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._thread.join(self.cycles * (self.stop_s + self.run_s) + 30)
+
+
+class _Dashboard:
+    """Polls the study dashboard's `nodes` (this node's load) as a logged-in experimenter, in a thread."""
+
+    def __init__(self, srv: FaultServer):
+        import threading
+
+        from server.auth import hash_password
+        from server.db import Database, queries
+
+        db = Database(srv.db_url)
+        with db.session() as s:
+            queries.create_admin(s, "ops", hash_password("a long enough password"))
+        db.dispose()
+        self.client = httpx.Client(base_url=srv.base, timeout=60)
+        r = self.client.post("/api/admin/login", json={"username": "ops", "password": "a long enough password"})
+        assert r.status_code == 200, r.text
+        self.seen: list[dict] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def once(self) -> dict:
+        r = self.client.get("/api/admin/studies/1/dashboard")
+        assert r.status_code == 200, r.text
+        return r.json()["nodes"][0]
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.5):
+            self.seen.append(self.once())
+
+    def __enter__(self) -> _Dashboard:
+        self.seen.append(self.once())
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(60)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_starved_worker_is_not_aborted_while_its_writer_progresses(make_server, backend):
+    """Issue 23: under CPU starvation (here the session worker stopped for 3 s out of every 4, longer
+    than the store's bound of 2.5 s each time; the database is fine) the drive is slow but not ended:
+    its writer stores ticks whenever the worker runs, so the drive runs to its end with every tick
+    stored. (Before, the bound was the oldest unstored tick's age in wall time: the first stop ended
+    the drive with "the database stored no tick for 2.5 s".) A truly stuck writer still ends the drive:
+    `test_database_unavailable_past_the_bound`."""
+    srv = make_server(backend, slow=True, env={"MERGE_STUDY_STORE_BOUND_S": "2.5"})
+    _, token = srv.participant()
+    dashboard = _Dashboard(srv)
+
+    async def go():
+        d = Driver(srv, token)
+        await d.connect()
+        await d.until_tick(3)
+        with dashboard, _Starver(srv, stop_s=3.0, run_s=1.0, cycles=3) as starver:
+            end = await d.until("trial_end", timeout=180)
+        return d, end, starver
+
+    d, end, starver = asyncio.run(go())
+    assert starver.done.is_set()
+    # the dashboard said the node was overloaded while it was starved, and why; and not once it ended
+    over = [n for n in dashboard.seen if n["overloaded"]]
+    assert over, dashboard.seen[-3:]
+    assert any("missed" in r for n in over for r in n["reasons"]) and over[0]["this_node"] and over[0]["drives"] == 1
+    after = dashboard.once()
+    assert after["drives"] == 0 and not after["overloaded"]
+    assert end["outcome"] != "aborted" and end["next_step"] == "questions", end
+    assert not [m for m in d.messages if m["type"] == "error"]
+    ticks = [t for t, _ in d.frames]
+    assert ticks == list(range(ticks[0], ticks[-1] + 1))
+    gap, burst = rhythm(d.frames)
+    assert gap >= 2.5  # the worker was starved indeed
+    assert srv.step_of(token) == ("questions", 0)
+    _stored(srv, "worker starved (SIGSTOP 3 s of every 4, x3)", token=token, trial_index=0, upto=ticks[-1],
+            max_gap_s=round(gap, 2))

@@ -1,4 +1,5 @@
-"""The study's dashboard: participants and their progress, trials per condition, exclusions."""
+"""The study's dashboard: participants and their progress, trials per condition, exclusions, and the
+server nodes' load (an overloaded node said so: server/runtime/nodes.py, node_loads)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from server.api.admin.schemas import (
     ConditionRow,
     DashboardOut,
     ExclusionRow,
+    NodeLoadOut,
     ParticipantRow,
     QuotaOut,
 )
@@ -21,7 +23,7 @@ from server.api.admin.studies import ERRORS, get_study, live_participant_ids, st
 from server.api.guards import DbId
 from server.db import queries, rights
 from server.db.models import ClientMeasurement, Event, Participant, Trial
-from server.runtime import flow
+from server.runtime import flow, nodes
 from study_protocol.schedule import start_alpha
 
 router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRoute, dependencies=DOCUMENTED)
@@ -165,5 +167,13 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
                             exclusions=exclusions,
                             screened_out=sum(p.step == flow.SCREENED_OUT for p in people.values()),
                             quota=QuotaOut(completed=completed, max_completed=quota, full=full),
-                            client_flags=client_flags(s, study, protocol))
+                            client_flags=client_flags(s, study, protocol), nodes=_node_loads(request))
+
+
+def _node_loads(request: Request) -> list[NodeLoadOut]:
+    """The nodes' load (server/runtime/nodes.py, node_loads): whether a node is overloaded, and why."""
+    sessions = request.app.state.sessions
+    loads = nodes.node_loads(request.app.state.db, sessions.node_id, list(sessions.live.values()),
+                             shared=sessions.shared, expiry_s=sessions.expiry_s)
+    return [NodeLoadOut(**n) for n in loads]
 

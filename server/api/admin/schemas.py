@@ -192,6 +192,22 @@ class DashboardOut(BaseModel):
                               "after the demographics (they never drive)")
     quota: QuotaOut
     client_flags: list[ClientFlagRow] = Field(description="trials whose page drew slowly or lost focus")
+    nodes: list[NodeLoadOut] = Field(default_factory=list, description="the server nodes' load now: this node, "
+                                     "then every other live node with drives; `overloaded` with the reasons")
+
+
+class NodeLoadOut(BaseModel):
+    node_id: str
+    this_node: bool = Field(description="the node that answered")
+    drives: int = Field(description="drives running on the node now")
+    recent_ticks: int = Field(description="the drives' recent ticks measured (the last 50 of each)")
+    missed_ticks: int = Field(description="of those, the ticks that started a whole tick or more late")
+    missed_share: float | None
+    lateness_mean_ms: float | None = Field(description="mean lateness of those ticks [ms]")
+    lateness_max_ms: float | None
+    store_backlog_max: int = Field(description="the most ticks a drive's worker has not stored yet")
+    overloaded: bool = Field(description="missed share >= 5 %, mean lateness >= 50 ms, or a backlog >= 15 ticks")
+    reasons: list[str]
 
 
 class QuotaOut(BaseModel):

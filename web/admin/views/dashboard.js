@@ -127,6 +127,40 @@ function exclusions(rows) {
   );
 }
 
+// The server nodes' load: a notice for each overloaded node (drives there are slow: missed or late
+// ticks, or ticks waiting to be stored), and the figures of every node.
+function overloadNotice(nodes) {
+  const over = (nodes ?? []).filter((n) => n.overloaded);
+  if (!over.length) return null;
+  return h("div", { class: "notice", id: "node-overload", role: "status" },
+    over.map((n) => `Server node ${n.node_id}${n.this_node ? " (this one)" : ""} is overloaded: ${n.reasons.join("; ")}. `
+      + "Its drives run late; start no more drives there until it recovers.").join("\n"));
+}
+
+function nodeLoads(nodes) {
+  const pct = (x) => (x == null ? "–" : `${(100 * x).toFixed(0)} %`);
+  return table(
+    ["Node", th("Drives", "num"), th("Recent ticks", "num"), th("Missed", "num"), th("Mean lateness ms", "num"),
+      th("Max lateness ms", "num"), th("Unstored ticks (max)", "num"), "Load"],
+    (nodes ?? []).map((n) =>
+      h(
+        "tr",
+        { dataset: { node: n.node_id } },
+        h("td", { class: "mono" }, n.node_id, n.this_node ? [" ", badge("this node")] : null),
+        h("td", { class: "num" }, String(n.drives)),
+        h("td", { class: "num" }, String(n.recent_ticks)),
+        h("td", { class: "num" }, `${n.missed_ticks} (${pct(n.missed_share)})`),
+        h("td", { class: "num" }, num(n.lateness_mean_ms, 0)),
+        h("td", { class: "num" }, num(n.lateness_max_ms, 0)),
+        h("td", { class: "num" }, String(n.store_backlog_max)),
+        h("td", { class: "wrap" }, n.overloaded ? badge("overloaded", "bad") : badge("ok", "ok"),
+          n.overloaded ? [" ", n.reasons.join("; ")] : null),
+      ),
+    ),
+    { empty: "No node." },
+  );
+}
+
 function clientFlags(rows) {
   return table(
     ["Participant", "Label", "Trial", th("fps (median)", "num"), th("fps (5th pct.)", "num"), th("out of focus s", "num"),
@@ -242,6 +276,7 @@ export function render(root, [id]) {
       const q = d.quota;
       const excludedPeople = new Set(d.exclusions.filter((x) => x.kind === "participant").map((x) => x.public_id));
       fill(body, 
+        overloadNotice(d.nodes),
         h(
           "div",
           { class: "cards" },
@@ -264,6 +299,8 @@ export function render(root, [id]) {
           h("section", {}, h("h2", {}, "Exclusions"), exclusions(d.exclusions))),
         h("h2", {}, "Deleted data (audit)"),
         h("div", { id: "deletions" }, deletions(audit)),
+        h("h2", {}, "Server nodes"),
+        h("div", { id: "node-loads" }, nodeLoads(d.nodes)),
       );
       updated.textContent = `updated ${when(new Date().toISOString(), true)}, every ${REFRESH_MS / 1000} s`;
       first = false;
