@@ -127,3 +127,50 @@ def test_the_tick_writer_stores_ticks_and_the_end_with_the_step_and_survives_a_r
         assert s.get(Trial, trial.id).outcome == result.outcome
         p = s.get(Participant, pid)
         assert p.step == (flow.QUESTIONS if result.outcome != "aborted" else flow.TRIAL)
+
+
+def test_the_store_is_bounded_by_the_writers_progress_not_by_wall_time(db, protocol):
+    """StoreProgress with the worker's real TickWriter on a locked database: time the worker did not
+    run (here a check 10 s after the last, as after a stopped process) adds one tick's length at most;
+    checks a tick apart reach the bound; a stored tick resets the clock; a backlog past its bound in
+    ticks ends the drive too."""
+    import time
+
+    from server.runtime.worker import StoreProgress, TickWriter
+    from tests.db.scripted import run_scripted
+    from tests.faults.harness import DatabaseLock
+
+    pid, _ = _at_trial(db, protocol)
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
+        spec = flow.current_spec(p)
+    _, ticks = run_scripted(protocol, spec)
+    writer = TickWriter(db, every_s=0.05)
+    try:
+        store = StoreProgress(writer, dt_s=0.2, bound_s=2.0, backlog_ticks=len(ticks))
+        assert store.check(0.0) is None and store.stall_s == 0.0  # nothing to store: no stall
+        with DatabaseLock(db.engine.url.render_as_string(hide_password=False), 8.0) as lock:
+            writer.add(trial.id, ticks[0])
+            now = 0.0
+            for _ in range(5):  # five checks 10 s apart: the process did not run in between
+                now += 10.0
+                assert store.check(now) is None
+            assert store.stall_s == pytest.approx(1.0) and store.backlog == 1
+            reason = None
+            for _ in range(10):  # checks a tick apart: the writer has run and stored nothing
+                now += 0.2
+                reason = reason or store.check(now)
+            assert reason is not None and "stored no tick for 2 s" in reason
+            tight = StoreProgress(writer, dt_s=0.2, bound_s=60.0, backlog_ticks=3)
+            for tick in ticks[1:5]:
+                writer.add(trial.id, tick)
+            assert "5 ticks wait to be stored (more than 3)" in tight.check(now)
+            lock.wait()
+        deadline = time.monotonic() + 60
+        while writer.stored < 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert writer.stored == 5
+        assert store.check(now + 0.2) is None and store.stall_s == 0.0 and store.backlog == 0
+    finally:
+        writer.close()
