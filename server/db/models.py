@@ -17,7 +17,8 @@ names follow ``NAMING`` so migrations name them the same on every backend.
 - ``ClientMeasurement``: what the participant's page measured during one trial (device, frame rate,
   round trip, focus), sent by the page at the trial's end; at most one per trial.
 - ``Deletion``: the append-only audit of deleted participant data (who, when, whose public id, why;
-  never the data). Triggers refuse UPDATE and DELETE on it (migration 0008).
+  never the data). Triggers refuse UPDATE and DELETE on it (migration 0008) and an insert of an id that
+  exists (migration 0011: INSERT OR REPLACE, ON CONFLICT).
 - ``Admin``: experimenter accounts (the password hash is made by the API, never stored in clear).
 """
 
@@ -405,5 +406,8 @@ class LiveSession(Base):
     lateness_mean_ms: Mapped[float | None] = mapped_column(Double)
     lateness_max_ms: Mapped[float | None] = mapped_column(Double)
     lateness_samples: Mapped[int] = mapped_column(Integer, default=0)
+    # of those samples, the ticks that started a whole tick or more late (migration 0011)
+    lateness_missed: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    store_backlog: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # ticks not stored yet
     started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
