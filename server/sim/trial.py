@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 from server.sim.attribution import Cause, collision_cause
+from server.sim.criticality import Criticality, criticality
 from server.sim.measures import agent_merge_time, success
 from server.sim.model import Action, CarState, TaskModel
 from server.sim.world import HUMAN, ROBOT, World, WorldState
@@ -76,6 +77,7 @@ class TrialResult:
     robot: AgentResult
     ticks: int
     collision_cause: Cause | None = None  # robot, human or both (server/sim/attribution.py)
+    criticality: Criticality | None = None  # surrogate safety measures (server/sim/criticality.py)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -220,4 +222,5 @@ class Trial:
         return TrialResult(outcome=self._outcome, collision=collided,
                            duration_s=self.t, human=agent(HUMAN), robot=agent(ROBOT),
                            ticks=len(self.ticks),
-                           collision_cause=collision_cause(self.model, self.ticks) if collided else None)
+                           collision_cause=collision_cause(self.model, self.ticks) if collided else None,
+                           criticality=criticality(self.model, self.ticks))
