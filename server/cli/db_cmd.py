@@ -95,10 +95,11 @@ def existing_database(db: str | None, verb: str, expected: tuple[type[Exception]
 
 @app.command()
 def migrate(db: DbOption = None) -> None:
-    """Upgrade the database to the newest schema (creates a SQLite file if there is none)."""
+    """Upgrade the database to the newest schema (creates a SQLite file if there is none), and compute the
+    criticality measures of ended trials stored before them from their ticks."""
     from sqlalchemy.exc import SQLAlchemyError
 
-    from server.db import Database
+    from server.db import Database, queries
 
     url = _url(db)
     database = None
@@ -107,6 +108,8 @@ def migrate(db: DbOption = None) -> None:
         before = database.current_revision()
         database.upgrade()
         after = database.current_revision()
+        with database.session() as s:  # trials stored before the criticality measures: from their ticks
+            filled = queries.backfill_criticality(s)
     except (SQLAlchemyError, OSError) as exc:
         raise _fail(f"cannot migrate {_shown(url)}: {_one_line(exc)}") from None
     finally:
@@ -114,6 +117,8 @@ def migrate(db: DbOption = None) -> None:
             database.dispose()
     change = "already at" if before == after else f"upgraded from {before or 'empty'} to"
     typer.echo(f"{_shown(url)}: {change} revision {after} (head)")
+    if filled:
+        typer.echo(f"criticality measures computed from the stored ticks of {filled} trial(s) stored before them")
 
 
 @app.command()

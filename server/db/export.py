@@ -75,6 +75,28 @@ _PILOT = _c("pilot", "boolean", "", "the experimenter's own preview run from the
             "simulated data)")
 
 
+# The trial's criticality measures (server/sim/criticality.py; docs/task_model.md, "Criticality measures").
+# In one band: |dx| < W (one car behind the other); side by side: |dy| < L; gap = |dy| - L (bumper to bumper).
+_NOT_COMPUTED = "; all six empty: not computed (a trial without ticks, or stored before the measures)"
+_CRITICALITY = (
+    _c("min_ttc_s", "float", "s", "minimum time to collision: min gap / closing speed over the ticks the cars were "
+       "in one band (|dx| < W) with the rear car faster (Hayward 1972); empty: never closing in one band"
+       + _NOT_COMPUTED),
+    _c("min_time_headway_s", "float", "s", "minimum time headway, net (bumper to bumper): min gap / the rear "
+       "car's speed over the ticks in one band (Vogel 2003's headway less L / speed); empty: never in one band "
+       "with a moving rear car"),
+    _c("pet_s", "float", "s", "post-encroachment time at the merge: the least time between one car's footprint "
+       "covering a stretch of the lane boundary while crossing it and the other's covering the same stretch "
+       "(Allen et al. 1978); 0: both at once; empty: their crossings never shared a stretch"),
+    _c("min_lateral_gap_m", "float", "m", "minimum lateral gap |dx| - W over the ticks the cars were side by side "
+       "(|dy| < L); negative: the footprints overlapped (a collision) by that much"),
+    _c("min_longitudinal_gap_m", "float", "m", "minimum longitudinal gap |dy| - L over the ticks in one band; "
+       "negative: the footprints overlapped by that much; empty: never in one band"),
+    _c("max_drac_mps2", "float", "m/s^2", "maximum deceleration rate to avoid a crash, closing speed^2 / (2 gap), "
+       "over the ticks of min_ttc_s (Cooper & Ferguson 1976); empty: never closing in one band"),
+)
+
+
 def _q(col: str, which: str) -> list[Col]:
     return [
         _c(col, "string", "", f"answer to the {which} question ({col}), as the option label shown; see Questions"),
@@ -169,6 +191,7 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("human_reward", "float", "", "the human agent's trial reward: sum of its per-step rewards"),
         _c("robot_reward", "float", "", "the robot agent's trial reward: sum of its per-step rewards"),
         _c("duration_s", "float", "s", "simulated time from the start to the trial's end"),
+        *_CRITICALITY,
         _c("n_ticks", "integer", "", "ticks stored for this trial (rows in ticks.csv)"),
         _c("started_at", "datetime", "UTC", "when the trial started"),
         _c("ended_at", "datetime", "UTC", "when the trial ended (empty: never ended)"),
@@ -244,6 +267,8 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "action in that step (empty: no layer ran)"),
         _c("safety_rejected", "string", "", "robot actions the safety layer rejected in that step, joined by + "
            "(empty: none, or no layer ran)"),
+        _c("safety_response", "string", "", "the safety layer's proper response to a human closing on the robot "
+           "in that step (e.g. speed-away, brake, steer-away); empty: none taken, or no layer ran"),
         _c("planner_replayable", "boolean", "", "False: that step's paper-mode planner call stopped at its time "
            "budget, so its result depends on wall time and a replay drives the stored action (empty: no planner "
            "call, or stored before it was recorded)"),
@@ -470,6 +495,7 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
             "human_success": r.human_success, "robot_success": r.robot_success,
             "human_merge_time_s": r.human_merge_time_s, "robot_merge_time_s": r.robot_merge_time_s,
             "human_reward": r.human_reward, "robot_reward": r.robot_reward, "duration_s": r.duration_s,
+            **{c.name: getattr(r, c.name) for c in _CRITICALITY},
             "n_ticks": r.n_ticks or 0, "started_at": r.started_at, "ended_at": r.ended_at,
             **_answers(labels[r.study_id], r.q1, r.q2), "response_time_s": r.response_time_s,
             "client_fps_median": r.client_fps,
@@ -514,7 +540,8 @@ def _tick_rows(conn: Connection, where) -> Iterable[dict]:
             "collision": r.collision, "world_collision": r.world_collision, "planner_value": r.planner_value,
             "planner_elapsed_ms": r.planner_elapsed_ms, "planner_exact": r.planner_exact,
             "planner_nodes": r.planner_nodes, "safety_override": r.safety_override,
-            "safety_rejected": r.safety_rejected, "planner_replayable": r.planner_replayable,
+            "safety_rejected": r.safety_rejected, "safety_response": r.safety_response,
+            "planner_replayable": r.planner_replayable,
             "planner_tiebreak_state": r.tiebreak_state,
             "estimate_mean": r.estimate_mean, "estimate": r.estimate,
             "estimate_updated": r.estimate_updated, "estimator_ms": r.estimator_ms, "robot_alpha": r.robot_alpha,

@@ -216,6 +216,15 @@ class Trial(Base):
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     # the server node that runs the live trial (NULL: headless runs, and trials from before nodes)
     node_id: Mapped[str | None] = mapped_column(String(64), index=True)
+    # Surrogate safety measures of the ended trial (server/sim/criticality.py, docs/task_model.md,
+    # "Criticality measures"); NULL where the situation never arose, all NULL when not computed (a
+    # trial stored before them: min_lateral_gap_m exists for every computed trial).
+    min_ttc_s: Mapped[float | None] = mapped_column(Double)  # [s] minimum time to collision
+    min_time_headway_s: Mapped[float | None] = mapped_column(Double)  # [s] minimum bumper-to-bumper time gap
+    pet_s: Mapped[float | None] = mapped_column(Double)  # [s] post-encroachment time at the merge
+    min_lateral_gap_m: Mapped[float | None] = mapped_column(Double)  # [m] signed, while side by side
+    min_longitudinal_gap_m: Mapped[float | None] = mapped_column(Double)  # [m] signed, while in one band
+    max_drac_mps2: Mapped[float | None] = mapped_column(Double)  # [m/s^2] deceleration rate to avoid a crash
 
     participant: Mapped[Participant] = relationship(back_populates="trials")
     response: Mapped[Response | None] = relationship(back_populates="trial")
@@ -256,6 +265,9 @@ class Tick(Base):
     planner_nodes: Mapped[int | None] = mapped_column(BigInteger)
     safety_override: Mapped[bool | None] = mapped_column(Boolean)  # the layer chose a non-optimal action
     safety_rejected: Mapped[str | None] = mapped_column(String(64))  # actions the layer rejected, e.g. "left+stay"
+    # the layer's proper response to a human closing on the robot, e.g. "speed-away", "brake", "steer-away";
+    # NULL: none taken (or no layer ran)
+    safety_response: Mapped[str | None] = mapped_column(String(32))
     # False: a budgeted paper-mode call stopped at its deadline (its result depends on wall time, so a
     # replay drives the stored action); NULL: no planner call, or stored before it was recorded
     planner_replayable: Mapped[bool | None] = mapped_column(Boolean)

@@ -27,6 +27,9 @@ Trials
   outcome again is a no-op; an abort is a no-op too (a late abort never overwrites a result: look at
   the returned ``trial.outcome``); any other outcome raises `TrialAlreadyEnded`. ``result=None`` with
   ``outcome="aborted"`` ends a trial whose runner is gone: rewards and duration from its stored ticks.
+  The criticality measures (server/sim/criticality.py) are the result's, else computed from the stored ticks.
+- `stored_criticality(s, trial_id)`: the measures from the stored ticks; `backfill_criticality(s, study=None)`
+  fills them in for ended trials stored before them.
 - `record_response(s, trial, *, q1, q2, response_time_s) -> Response`: validates against the
   protocol's questionnaire (`InvalidAnswer`); the same answer again returns the stored row, a
   different one raises `DuplicateAnswer`.
@@ -65,6 +68,8 @@ from server.db.models import (
     Trial,
     utcnow,
 )
+from server.sim.criticality import MEASURES, Criticality, criticality
+from server.sim.model import CarState, TaskModel
 from server.sim.trial import OUTCOMES, TrialResult
 from server.sim.trial import Tick as SimTick
 from study_protocol.loader import protocol_from_json, protocol_hash, protocol_json
@@ -320,6 +325,7 @@ def tick_row(trial_id: int, tick: SimTick) -> dict:
                planner_exact=_opt_bool(planner.get("exact")), planner_nodes=_opt_int(planner.get("nodes")),
                safety_override=_opt_bool(planner.get("safety_override")),
                safety_rejected=planner.get("safety_rejected"),
+               safety_response=planner.get("safety_response"),
                planner_replayable=_opt_bool(planner.get("replayable")),
                tiebreak_state=planner.get("tiebreak_state"),
                estimate_mean=_opt_float(planner.get("estimate_mean")),
@@ -361,6 +367,11 @@ def finish_trial(s: Session, trial_id: int, result: TrialResult | None, *, outco
                          .where(Tick.trial_id == trial_id)).one()
         values = dict(human_reward=float(sums[0] or 0.0), robot_reward=float(sums[1] or 0.0),
                       duration_s=float(sums[2] or 0.0), collision=bool(sums[4] or 0))
+    crit = result.criticality if result is not None and result.criticality is not None else None
+    if crit is None:  # no result (or one made without the measures): from the stored ticks
+        crit = stored_criticality(s, trial_id)
+    if crit is not None:
+        values.update(crit.as_dict())
     s.flush()
     done = s.execute(
         update(Trial).where(Trial.id == trial_id, Trial.outcome.is_(None))
@@ -374,6 +385,50 @@ def finish_trial(s: Session, trial_id: int, result: TrialResult | None, *, outco
         raise TrialAlreadyEnded(f"trial {trial_id} (index {trial.index}) already ended as {trial.outcome!r}; "
                                 f"not changed to {final!r}")
     return trial
+
+
+@dataclass(frozen=True)
+class _StoredTick:
+    t: float
+    human: CarState | None
+    robot: CarState | None
+
+
+def stored_criticality(s: Session, trial_id: int) -> Criticality | None:
+    """The trial's criticality measures (server/sim/criticality.py) from its stored ticks and its
+    study's protocol; None for a trial without ticks (or no such trial)."""
+    trial = s.get(Trial, trial_id)
+    if trial is None:
+        return None
+    rows = s.execute(select(Tick.t, Tick.human_y, Tick.human_x, Tick.human_v, Tick.robot_y, Tick.robot_x,
+                            Tick.robot_v).where(Tick.trial_id == trial_id).order_by(Tick.tick)).all()
+    if not rows:
+        return None
+
+    def car(y, x, v) -> CarState | None:
+        return None if y is None or x is None or v is None else CarState(float(y), float(x), float(v))
+
+    ticks = [_StoredTick(float(r[0]), car(*r[1:4]), car(*r[4:7])) for r in rows]
+    return criticality(TaskModel.from_protocol(get_protocol(trial.participant.study)), ticks)
+
+
+def backfill_criticality(s: Session, study: Study | None = None) -> int:
+    """Compute and store the measures of every ended trial (of `study`, else of all) stored before them
+    (``min_lateral_gap_m`` NULL, which every computed trial with ticks has); returns how many were
+    filled. Idempotent: a filled trial is never written again."""
+    q = select(Trial.id).where(Trial.outcome.is_not(None), Trial.min_lateral_gap_m.is_(None)).order_by(Trial.id)
+    if study is not None:
+        q = q.join(Participant).where(Participant.study_id == study.id)
+    filled = 0
+    for trial_id in list(s.scalars(q)):
+        crit = stored_criticality(s, trial_id)
+        if crit is None or crit.min_lateral_gap_m is None:
+            continue
+        s.execute(update(Trial).where(Trial.id == trial_id, Trial.min_lateral_gap_m.is_(None))
+                  .values(**crit.as_dict()).execution_options(synchronize_session=False))
+        filled += 1
+    s.flush()
+    return filled
 
 
 def _check_answer(column: str, question: Question, value) -> None:
@@ -546,12 +601,14 @@ def count_admins(s: Session) -> int:
 
 
 __all__ = [
-    "ANSWER_COLUMNS", "ConditionCount", "DuplicateAnswer", "DuplicateParticipant", "InvalidAnswer",
-    "ParticipantProgress", "TrialAlreadyEnded", "add_ticks", "admin_by_username", "complete_participant",
+    "ANSWER_COLUMNS", "MEASURES", "ConditionCount", "DuplicateAnswer", "DuplicateParticipant", "InvalidAnswer",
+    "ParticipantProgress", "TrialAlreadyEnded", "add_ticks", "admin_by_username", "backfill_criticality",
+    "complete_participant",
     "condition_counts", "count_admins", "create_admin", "create_participant", "create_study", "events_of",
     "finish_trial", "get_protocol", "list_studies", "log_event", "participant_by_external_id",
     "participant_by_public_id", "participant_by_token", "participant_progress", "questions", "record_consent",
     "record_demographics", "record_response", "schedule_of", "set_step", "set_study_status", "start_trial",
+    "stored_criticality",
     "study_by_id", "study_by_link_token", "tick_row", "ticks_of", "touch", "trial_by_index", "trials_of",
     "unfinished_trials",
 ]

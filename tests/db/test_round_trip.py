@@ -19,6 +19,7 @@ import pytest
 from server.db import queries as q
 from server.db.export import export
 from server.db.models import Participant, Study
+from server.sim.criticality import MEASURES
 from tests.db.scripted import run_scripted
 
 TRIALS_REQUIRED = (
@@ -150,6 +151,7 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                                                                           res.robot.merge_time_s)
         assert (row["human_reward"], row["robot_reward"]) == (res.human.reward, res.robot.reward)
         assert row["n_ticks"] == len(w["ticks"])
+        assert {m: row[m] for m in MEASURES} == res.criticality.as_dict()
         assert row["node_id"] == f"node-{w['spec'].index % 2}"
         assert row["started_at"] <= row["ended_at"]
         assert (row["q1_value"], row["q2_value"]) == (ans["q1"], ans["q2"])
@@ -181,6 +183,7 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                 "planner_elapsed_ms": planner.get("elapsed_ms"), "planner_exact": planner.get("exact"),
                 "planner_nodes": planner.get("nodes"), "safety_override": planner.get("safety_override"),
                 "safety_rejected": planner.get("safety_rejected") or None,
+                "safety_response": planner.get("safety_response"),
                 "planner_replayable": planner.get("replayable"),
                 "planner_tiebreak_state": planner.get("tiebreak_state"),
                 "estimate_mean": planner.get("estimate_mean"),
