@@ -39,6 +39,8 @@ Trials
 Admin page
 - `participant_progress(s, study) -> list[ParticipantProgress]`
 - `condition_counts(s, study, *, include_practice=False, include_simulated=False) -> list[ConditionCount]`
+- `condition_criticality(s, study, ...) -> {(road, alpha, rule): CriticalitySummary}`: the same trials'
+  criticality measures (median min TTC, share below 1.5 s, median PET, DRAC and longitudinal gap)
 - `create_admin(s, username, password_hash) -> Admin`, `admin_by_username(s, username)`
 """
 
@@ -48,6 +50,7 @@ import functools
 import json
 import math
 import secrets
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -68,7 +71,7 @@ from server.db.models import (
     Trial,
     utcnow,
 )
-from server.sim.criticality import MEASURES, Criticality, criticality
+from server.sim.criticality import MEASURES, TTC_CRITICAL_S, Criticality, criticality
 from server.sim.model import CarState, TaskModel
 from server.sim.trial import OUTCOMES, TrialResult
 from server.sim.trial import Tick as SimTick
@@ -583,6 +586,50 @@ def condition_counts(s: Session, study: Study, *, include_practice: bool = False
     return out
 
 
+@dataclass(frozen=True)
+class CriticalitySummary:
+    """The criticality measures of one condition's ended trials (server/sim/criticality.py)."""
+
+    trials: int  # ended trials with the measures computed
+    ttc_trials: int  # of them, trials with a min TTC (the cars closed in one band)
+    min_ttc_median_s: float | None  # median min TTC over the ttc_trials
+    ttc_critical: int  # trials whose min TTC was below TTC_CRITICAL_S
+    ttc_critical_share: float | None  # ttc_critical / trials
+    pet_median_s: float | None  # median PET at the merge over the trials that have one
+    max_drac_median_mps2: float | None  # median max DRAC over the trials that have one
+    min_longitudinal_gap_median_m: float | None  # median over the trials that have one
+
+
+def _median(values: list[float]) -> float | None:
+    return float(statistics.median(values)) if values else None
+
+
+def condition_criticality(s: Session, study: Study, *, include_practice: bool = False,
+                          include_simulated: bool = False) -> dict[tuple[float, float, str | None], CriticalitySummary]:
+    """Per condition (road length, alpha, adaptive rule), the same trials as `condition_counts`: the
+    summary of the criticality measures of those that ended with them computed."""
+    q = (select(Trial.road_length_m, Trial.alpha, Trial.adaptive_rule, Trial.min_ttc_s, Trial.pet_s,
+                Trial.max_drac_mps2, Trial.min_longitudinal_gap_m)
+         .join(Participant).where(Participant.study_id == study.id, Participant.withdrawn_at.is_(None),
+                                  Trial.outcome.is_not(None), Trial.min_lateral_gap_m.is_not(None)))
+    if not include_practice:
+        q = q.where(Trial.practice.is_(False))
+    if not include_simulated:
+        q = q.where(Participant.simulated.is_(False), Participant.pilot.is_(False))
+    groups: dict[tuple, list] = {}
+    for road, alpha, rule, *measures in s.execute(q):
+        groups.setdefault((road, alpha, rule), []).append(measures)
+    out = {}
+    for key, rows in groups.items():
+        ttc, pet, drac, lon = ([r[i] for r in rows if r[i] is not None] for i in range(4))
+        critical = sum(t < TTC_CRITICAL_S for t in ttc)
+        out[key] = CriticalitySummary(trials=len(rows), ttc_trials=len(ttc), min_ttc_median_s=_median(ttc),
+                                      ttc_critical=critical, ttc_critical_share=critical / len(rows),
+                                      pet_median_s=_median(pet), max_drac_median_mps2=_median(drac),
+                                      min_longitudinal_gap_median_m=_median(lon))
+    return out
+
+
 def create_admin(s: Session, username: str, password_hash: str) -> Admin:
     if not username or not password_hash:
         raise ValueError("an admin needs a username and a password hash")
@@ -601,10 +648,12 @@ def count_admins(s: Session) -> int:
 
 
 __all__ = [
-    "ANSWER_COLUMNS", "MEASURES", "ConditionCount", "DuplicateAnswer", "DuplicateParticipant", "InvalidAnswer",
+    "ANSWER_COLUMNS", "MEASURES", "ConditionCount", "CriticalitySummary", "DuplicateAnswer", "DuplicateParticipant",
+    "InvalidAnswer",
     "ParticipantProgress", "TrialAlreadyEnded", "add_ticks", "admin_by_username", "backfill_criticality",
     "complete_participant",
-    "condition_counts", "count_admins", "create_admin", "create_participant", "create_study", "events_of",
+    "condition_counts", "condition_criticality", "count_admins", "create_admin", "create_participant",
+    "create_study", "events_of",
     "finish_trial", "get_protocol", "list_studies", "log_event", "participant_by_external_id",
     "participant_by_public_id", "participant_by_token", "participant_progress", "questions", "record_consent",
     "record_demographics", "record_response", "schedule_of", "set_step", "set_study_status", "start_trial",

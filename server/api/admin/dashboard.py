@@ -11,6 +11,7 @@ from server.api.admin.schemas import (
     BalanceOut,
     ClientFlagRow,
     ConditionRow,
+    CriticalityOut,
     DashboardOut,
     ExclusionRow,
     ParticipantRow,
@@ -22,6 +23,7 @@ from server.api.guards import DbId
 from server.db import queries, rights
 from server.db.models import ClientMeasurement, Event, Participant, Trial
 from server.runtime import flow
+from server.sim.criticality import TTC_CRITICAL_S
 from study_protocol.schedule import start_alpha
 
 router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRoute, dependencies=DOCUMENTED)
@@ -94,6 +96,10 @@ def abort_reasons(s, trial_ids: list[int]) -> dict[int, str]:
     return reasons
 
 
+def _criticality(summary: queries.CriticalitySummary | None) -> CriticalityOut | None:
+    return None if summary is None else CriticalityOut(**asdict(summary), ttc_critical_s=TTC_CRITICAL_S)
+
+
 def _balance(rows: list[ConditionRow]) -> BalanceOut:
     counts = [r.completed + r.collision + r.timeout for r in rows if r.in_design]
     k, n = len(counts), sum(counts)
@@ -126,7 +132,9 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
                 created_at=pp.created_at, last_seen_at=pp.last_seen_at,
             ) for pp in queries.participant_progress(s, study)]
         design = {(c.road_length_m, start_alpha(protocol, c), c.rule) for c in protocol.conditions.all()}
-        conditions = [ConditionRow(**asdict(c), in_design=(c.road_length_m, c.alpha, c.adaptive_rule) in design)
+        crit = queries.condition_criticality(s, study, include_simulated=include_simulated)
+        conditions = [ConditionRow(**asdict(c), in_design=(c.road_length_m, c.alpha, c.adaptive_rule) in design,
+                                   criticality=_criticality(crit.get((c.road_length_m, c.alpha, c.adaptive_rule))))
                       for c in queries.condition_counts(s, study, include_simulated=include_simulated)]
         exclusions: list[ExclusionRow] = []
         rules = protocol.exclusions

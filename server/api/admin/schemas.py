@@ -161,6 +161,22 @@ class ConditionRow(BaseModel):
     collision_robot: int = 0  # collisions the robot caused (alone or with the human)
     collision_human: int = 0  # collisions the human alone caused
     adaptive_rule: str | None = None  # an adaptive condition's rule (alpha: the robot's alpha at the start)
+    criticality: CriticalityOut | None = Field(None, description="the criticality measures of the condition's "
+                                               "ended trials (None: no ended trial with them computed)")
+
+
+class CriticalityOut(BaseModel):
+    """A condition's criticality measures (server/sim/criticality.py; docs/task_model.md)."""
+
+    trials: int = Field(description="ended trials with the measures computed")
+    ttc_trials: int = Field(description="of them, trials in which the cars closed in one band (a min TTC)")
+    min_ttc_median_s: float | None = Field(description="median min time to collision over the ttc_trials")
+    ttc_critical: int = Field(description="trials whose min TTC was below ttc_critical_s")
+    ttc_critical_share: float | None = Field(description="ttc_critical / trials")
+    ttc_critical_s: float = Field(description="the threshold of a critical encounter [s]")
+    pet_median_s: float | None = Field(description="median post-encroachment time at the merge (trials with one)")
+    max_drac_median_mps2: float | None = Field(description="median max deceleration rate to avoid a crash")
+    min_longitudinal_gap_median_m: float | None = Field(description="median min bumper-to-bumper gap in one band")
 
 
 class BalanceOut(BaseModel):
@@ -296,6 +312,13 @@ class TrialRow(BaseModel):
     human_reward: float | None
     robot_reward: float | None
     duration_s: float | None
+    # criticality measures (server/sim/criticality.py); None where undefined or not computed
+    min_ttc_s: float | None = None
+    min_time_headway_s: float | None = None
+    pet_s: float | None = None
+    min_lateral_gap_m: float | None = None
+    min_longitudinal_gap_m: float | None = None
+    max_drac_mps2: float | None = None
     answers: list[AnswerOut]
     response_time_s: float | None
     started_at: datetime

@@ -16,13 +16,15 @@ from server.api.admin.studies import ERRORS, get_study
 from server.api.guards import INT32_MAX, DbId
 from server.db import queries
 from server.db.models import Event, Participant, Response, Study, Tick, Trial
+from server.sim.criticality import MEASURES
 from study_protocol.schema import Protocol
 
 router = APIRouter(prefix="/api/admin", tags=["admin"], route_class=AdminAPIRoute, dependencies=DOCUMENTED)
 
 TICK_COLUMNS = ("tick", "t", "human_y", "human_x", "human_v", "human_lane", "robot_y", "robot_x", "robot_v",
                 "robot_lane", "human_action", "robot_action", "keys", "human_reward", "robot_reward", "collision",
-                "planner_elapsed_ms", "safety_override", "safety_rejected", "estimate_mean", "robot_alpha")
+                "planner_elapsed_ms", "safety_override", "safety_rejected", "safety_response",
+                "estimate_mean", "robot_alpha")
 
 
 def _answers(protocol: Protocol, response: Response | None) -> list[AnswerOut]:
@@ -46,6 +48,7 @@ def _row(t: Trial, p: Participant, r: Response | None, protocol: Protocol) -> Tr
         human_success=t.human_success, robot_success=t.robot_success,
         human_merge_time_s=t.human_merge_time_s, robot_merge_time_s=t.robot_merge_time_s,
         human_reward=t.human_reward, robot_reward=t.robot_reward, duration_s=t.duration_s,
+        **{m: getattr(t, m) for m in MEASURES},
         answers=_answers(protocol, r), response_time_s=None if r is None else r.response_time_s,
         started_at=t.started_at, ended_at=t.ended_at)
 

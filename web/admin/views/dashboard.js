@@ -109,6 +109,33 @@ function conditions(rows, balance) {
   );
 }
 
+/** The surrogate safety measures of each condition's ended trials (server/sim/criticality.py). */
+function criticality(rows) {
+  const shown = rows.filter((r) => r.criticality);
+  const threshold = shown.length ? shown[0].criticality.ttc_critical_s : 1.5;
+  const pct = (x) => (x == null ? "–" : `${Math.round(100 * x)} %`);
+  return h("div", {},
+    table(
+      ["Road [m]", th("α", "num"), th("Trials", "num"), th("Median min TTC [s] (trials)", "num", "over the trials in which the cars closed in one lane band"),
+        th(`TTC < ${threshold} s`, "num"), th("Median PET [s]", "num", "post-encroachment time at the merge"),
+        th("Median max DRAC [m/s²]", "num"), th("Median min gap [m]", "num", "bumper to bumper, in one lane band")],
+      shown.map((r) => {
+        const c = r.criticality;
+        const level = r.adaptive_rule ? `adaptive ${r.adaptive_rule}` : String(r.alpha);
+        return h("tr", { dataset: { road: String(r.road_length_m), alpha: level } },
+          h("td", {}, `${r.road_length_m}`), h("td", { class: "num" }, level), h("td", { class: "num" }, String(c.trials)),
+          h("td", { class: "num" }, `${num(c.min_ttc_median_s, 2)} (${c.ttc_trials})`),
+          h("td", { class: "num" }, `${pct(c.ttc_critical_share)} (${c.ttc_critical})`),
+          h("td", { class: "num" }, num(c.pet_median_s, 2)), h("td", { class: "num" }, num(c.max_drac_median_mps2, 2)),
+          h("td", { class: "num" }, num(c.min_longitudinal_gap_median_m, 2)));
+      }),
+      { empty: "No ended trial with criticality measures yet." },
+    ),
+    h("p", { class: "muted small" }, "Ended, non-practice trials (aborted ones included) of the same participants as the counts above. "
+      + "TTC: time to collision of the rear car in one lane band; PET: post-encroachment time where the lane changes cross; "
+      + "DRAC: deceleration needed to avoid a crash (docs/task_model.md)."));
+}
+
 function exclusions(rows) {
   return table(
     ["What", "Participant", "Label", "Trial", "Reason"],
@@ -262,6 +289,8 @@ export function render(root, [id]) {
         h("div", { class: "cols" },
           h("section", {}, h("h2", {}, "Trials per condition"), conditions(d.conditions, d.balance)),
           h("section", {}, h("h2", {}, "Exclusions"), exclusions(d.exclusions))),
+        h("h2", {}, "Criticality per condition"),
+        h("div", { id: "criticality" }, criticality(d.conditions)),
         h("h2", {}, "Deleted data (audit)"),
         h("div", { id: "deletions" }, deletions(audit)),
       );

@@ -36,6 +36,25 @@ export function framesFromTicks(ticks, config) {
   return frames;
 }
 
+/** The safety layer's record of tick i: override, rejected actions, its proper response. */
+export function safetyText(k, i) {
+  const parts = [];
+  if (k.safety_override?.[i]) parts.push("override");
+  if (k.safety_rejected?.[i]) parts.push(`rejected ${k.safety_rejected[i]}`);
+  if (k.safety_response?.[i]) parts.push(`response: ${k.safety_response[i]}`);
+  if (parts.length) return parts.join(" · ");
+  return k.safety_override?.[i] == null ? "–" : "optimum driven";
+}
+
+/** A trial's criticality measures (server/sim/criticality.py); "–" where undefined or not computed. */
+export function criticalityText(t) {
+  if (t.min_lateral_gap_m == null) return "not computed";
+  const s = (v, unit, d = 2) => (v == null ? "–" : `${num(v, d)} ${unit}`);
+  return `min TTC ${s(t.min_ttc_s, "s")} · min headway ${s(t.min_time_headway_s, "s")} · PET ${s(t.pet_s, "s")} · `
+    + `min gap lateral ${s(t.min_lateral_gap_m, "m")}, longitudinal ${s(t.min_longitudinal_gap_m, "m")} · `
+    + `max DRAC ${s(t.max_drac_mps2, "m/s²")}`;
+}
+
 export async function render(root, [trialId], ctx) {
   const d = await get(`/api/admin/trials/${trialId}`);
   const t = d.trial;
@@ -99,6 +118,7 @@ export async function render(root, [trialId], ctx) {
           ["Merge time [s]", `${num(t.human_merge_time_s, 2)} / ${num(t.robot_merge_time_s, 2)}`],
           ["Reward", `${num(t.human_reward, 2)} / ${num(t.robot_reward, 2)}`],
           ["Duration", `${num(t.duration_s, 1)} s, ${frames.length} ticks`],
+          ["Criticality", criticalityText(t)],
           ["Robot", [h("span", { class: "swatch", style: { color: t.robot_colour } }, "■"), ` ${t.robot_colour} · planner ${t.planner_mode} · world ${t.world}`]],
           ["Started", when(t.started_at, true)],
         ])),
@@ -133,6 +153,7 @@ export async function render(root, [trialId], ctx) {
       ["Reward", `${num(k.human_reward[i], 2)} / ${num(k.robot_reward[i], 2)}`],
       ["Collision", k.collision[i] ? badge("collision", "bad") : "no"],
       ["Planner time", k.planner_elapsed_ms[i] == null ? "–" : `${num(k.planner_elapsed_ms[i], 1)} ms`],
+      ["Safety layer", safetyText(k, i)],
       ["Estimate E[αH] / robot α", `${k.estimate_mean?.[i] == null ? "–" : num(k.estimate_mean[i], 2)} / ${k.robot_alpha?.[i] == null ? "–" : num(k.robot_alpha[i], 2)}`],
     ]));
     const post = k.estimate?.[i];

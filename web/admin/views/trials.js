@@ -94,6 +94,9 @@ export async function render(root, [id], ctx) {
         h("td", { class: "num" }, `${num(t.human_merge_time_s, 1)} / ${num(t.robot_merge_time_s, 1)}`),
         h("td", { class: "num" }, `${num(t.human_reward, 1)} / ${num(t.robot_reward, 1)}`),
         h("td", { class: "num" }, num(t.duration_s, 1)),
+        h("td", { class: "num", dataset: { ttc: t.min_ttc_s ?? "" },
+          title: t.min_lateral_gap_m == null ? "criticality not computed" : `PET ${num(t.pet_s, 2)} s · max DRAC ${num(t.max_drac_mps2, 2)} m/s²` },
+          t.min_ttc_s == null ? "–" : num(t.min_ttc_s, 2)),
         q.map((question, i) => {
           const a = t.answers[i];
           return h("td", { title: question.text }, a ? a.label : "–");
@@ -113,6 +116,7 @@ export async function render(root, [id], ctx) {
       table(
         [th("ID", "num"), "Participant", "Label", th("Trial", "num"), th("Road [m]", "num"), th("α", "num"), "Outcome",
           "Success human / robot", th("Merge time [s] h / r", "num"), th("Reward h / r", "num"), th("Duration [s]", "num"),
+          th("Min TTC [s]", "num", "minimum time to collision (– : the cars never closed in one lane band)"),
           ...q.map((question, i) => th(`Q${i + 1}`, "", question.text)), "Started"],
         rows,
         { empty: "No trial matches." },
