@@ -226,3 +226,37 @@ def estimate_figure(paths: list[tuple[str, pd.DataFrame]], title: str) -> Figure
     ax.grid(alpha=0.3)
     return fig
 
+
+
+VIEW_COLOURS = {"top-down": "#1f77b4", "first-person": "#ff7f0e"}
+
+
+def perceived_safety_figure(trials: pd.DataFrame, views: list[str], title: str, q2_options=()) -> Figure:
+    """Q2's option value against the time margin (`risk_ttc_s`, analysis/criticality.py), one colour per
+    view: the answers (jittered a little so equal ones stay visible) and each view's least-squares line."""
+    fig = Figure(figsize=(6.5, 4.0))
+    ax = fig.add_subplot()
+    d = trials[trials["risk_ttc_s"].notna() & trials["q2_value"].notna()] if "q2_value" in trials else trials[:0]
+    if not len(d):
+        _no_data(ax, "no answered trials with criticality measures")
+    rng = np.random.default_rng(0)  # the jitter only: the same picture every time
+    for i, view in enumerate(views):
+        g = d[d["view"] == view] if "view" in d.columns else d
+        if not len(g):
+            continue
+        colour = VIEW_COLOURS.get(view, f"C{i + 2}")
+        x, y = g["risk_ttc_s"].to_numpy(dtype=float), g["q2_value"].to_numpy(dtype=float)
+        ax.scatter(x, y + rng.uniform(-0.12, 0.12, len(y)), s=12, alpha=0.5, color=colour, label=view)
+        if len(np.unique(x)) > 1:
+            slope, icpt = np.polyfit(x, y, 1)
+            xs = np.array([0.0, float(x.max())])
+            ax.plot(xs, icpt + slope * xs, color=colour, linewidth=1.5)
+    if q2_options:
+        ax.set_yticks([o.value for o in q2_options], [o.label for o in q2_options])
+    ax.set_xlabel("time margin [s]: least of min TTC, headway, PET (0: collision; 10: none)")
+    ax.set_ylabel("Q2: did the other car drive safely?")
+    ax.set_title(title, fontsize=10)
+    if len(d):
+        ax.legend(frameon=False, fontsize=8)
+    ax.grid(alpha=0.3)
+    return fig

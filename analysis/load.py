@@ -15,6 +15,8 @@ import pandas as pd
 from study_protocol.loader import protocol_from_json
 from study_protocol.schema import VIEWS, Protocol
 
+CRITICALITY_COLUMNS = ("min_ttc_s", "min_time_headway_s", "pet_s", "min_lateral_gap_m", "min_longitudinal_gap_m",
+                       "max_drac_mps2")
 PARTICIPANT_BOOLS = ("driving_licence", "simulated", "completed", "pilot")
 TRIAL_BOOLS = ("practice", "simulated", "collision", "human_success", "robot_success")
 RESPONSE_BOOLS = ("practice",)
@@ -22,7 +24,9 @@ TICK_BOOLS = ("collision", "planner_exact", "safety_override")
 
 TRIAL_FLOATS = ("road_length_m", "alpha", "human_merge_time_s", "robot_merge_time_s", "human_reward",
                 "robot_reward", "q1_value", "q2_value", "duration_s", "human_start_speed_mps",
-                "robot_start_speed_mps", "client_fps_median", "client_lost_focus_s")
+                "robot_start_speed_mps", "client_fps_median", "client_lost_focus_s",
+                # the criticality measures (server/sim/criticality.py); exports made before them: all NaN
+                *CRITICALITY_COLUMNS)
 TICK_FLOATS = ("t_s", "human_y_m", "human_x_m", "human_v_mps", "human_lane", "robot_y_m", "robot_x_m",
                "robot_v_mps", "robot_lane", "human_reward", "robot_reward")
 
@@ -168,6 +172,9 @@ def load_export(export_dir: str | Path, *, study_id: str | None = None) -> Expor
         if col in ticks.columns:
             _bool_column(ticks, col, "ticks.csv", default=None if col == "planner_exact" else False)
 
+    for col in CRITICALITY_COLUMNS:
+        if col not in trials.columns:
+            trials[col] = np.nan
     _float_columns(trials, TRIAL_FLOATS, "trials.csv")
     _float_columns(responses, ("q1_value", "q2_value", "response_time_s"), "responses.csv")
     _float_columns(ticks, TICK_FLOATS, "ticks.csv")

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from analysis import criticality as crit
 from analysis import estimate
 from analysis import figures as fg
 from analysis import text as tx
@@ -63,6 +64,9 @@ class ReportContent:
     versus_truth: pd.DataFrame | None = None
     # view -> the same tables and tests on that view's trials; only when the data has more than one view
     by_view: dict[str, ViewBlock] = field(default_factory=dict)
+    # the measured criticality per view, condition and measure (analysis/criticality.py), and Q2 against it
+    criticality: pd.DataFrame | None = None
+    perceived_safety: dict | None = None
 
 
 @dataclass
@@ -150,6 +154,11 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
             content.versus_truth = vs if len(vs) else None
     if content.by_view:
         content.stats["by_view"] = {v: b.stats for v, b in content.by_view.items()}
+    rows = crit.distribution_rows(protocol, trials)
+    content.criticality = pd.DataFrame(rows)
+    content.perceived_safety = crit.perceived_safety(protocol, trials)
+    content.stats["criticality"] = {"distribution": rows,
+                                    "perceived_safety": content.perceived_safety}
     content.stats["meta"] = _meta(study, protocol, content)
     return content
 
@@ -173,22 +182,22 @@ def _levels_html(content: ReportContent) -> str:
     alphas) and, for simulated participants of known alpha_H, the estimate against the truth."""
     parts = ["<h2 id=\"estimate\">The robot's estimate of the participant's selfishness</h2>"]
     rows = []
-    for _, r in content.by_level.iterrows():
+    for r in content.by_level.to_dict("records"):  # not iterrows: it makes a row of numbers all floats
         level = r["level"] if isinstance(r["level"], str) else f"{float(r['level']):g}"
-        rows.append([level, str(r["n_trials"]), _mse(r["human_reward_mean"], r["human_reward_se"]),
+        rows.append([level, _count(r["n_trials"]), _mse(r["human_reward_mean"], r["human_reward_se"]),
                      _mse(r["robot_reward_mean"], r["robot_reward_se"]),
                      _mse(r["human_merge_time_mean_s"], r["human_merge_time_se_s"], " s"),
                      _mse(r["robot_merge_time_mean_s"], r["robot_merge_time_se_s"], " s"),
-                     str(r["collision"])])
+                     _count(r["collision"])])
     parts.append(_table(["α level", "trials", "human reward", "robot reward", "human merge time",
                          "robot merge time", "collisions"], rows, cls="by-level"))
     parts.append('<p class="note">Every analysed trial per alpha level: the fixed alphas, then the adaptive '
                  "robots, whose alpha followed the estimate by their rule (as in the tables per selfishness "
                  "factor). Mean ± SE over trials.</p>")
     if content.versus_truth is not None:
-        rows = [[f"{r['human_alpha']:g}", str(r["n_drives"]), f"{r['estimate_mean']:.2f}",
+        rows = [[f"{r['human_alpha']:g}", _count(r["n_drives"]), f"{r['estimate_mean']:.2f}",
                  "–" if r["estimate_sd"] is None or pd.isna(r["estimate_sd"]) else f"{r['estimate_sd']:.2f}",
-                 f"{100 * r['within']:.0f} %"] for _, r in content.versus_truth.iterrows()]
+                 f"{100 * r['within']:.0f} %"] for r in content.versus_truth.to_dict("records")]
         parts.append(_table(["true αH", "drives", f"mean E[αH] at {estimate.AT_S:g} s", "SD",
                              f"within {estimate.WITHIN:g}"], rows, cls="estimate-truth"))
         parts.append('<p class="note">Simulated participants of known selfishness (their driver model\'s '
@@ -293,7 +302,13 @@ def _make_figures(study: AnalysedStudy, protocol: Protocol, content: ReportConte
                   ) -> dict[str, list[fg.SavedFigure]]:
     """Figures grouped by report section."""
     out: dict[str, list[fg.SavedFigure]] = {"measures": [], "failure": [], "answers": [], "trajectories": [],
-                                            "estimate": []}
+                                            "estimate": [], "criticality": []}
+    t = "Perceived safety (Q2) against the time margin (least of min TTC, headway and PET), per view"
+    d = study.trials.assign(risk_ttc_s=crit.risk_ttc(study.trials))
+    out["criticality"].append(fg.save(fg.perceived_safety_figure(d, crit.views_of(study.trials), t,
+                                                                 q2_options=questions(protocol)[1][1].options
+                                                                 if len(questions(protocol)) > 1 else []),
+                                      fig_dir, "q2_vs_ttc", t))
     if content.by_level is not None:
         t = "The robot's estimate of the participant's selfishness over a drive (first drive per α level)"
         out["estimate"].append(fg.save(fg.estimate_figure(_estimate_paths(study), t), fig_dir,
@@ -363,6 +378,10 @@ def write_report(study: AnalysedStudy, protocol: Protocol, out_dir: str | Path, 
             paths[f"{name}_by_view"] = out / "tables" / f"{name}_by_view.csv"
             pd.concat([getattr(b, name).assign(view=v) for v, b in content.by_view.items()],
                       ignore_index=True).to_csv(paths[f"{name}_by_view"], index=False)
+    paths["criticality"] = out / "tables" / "criticality.csv"
+    content.criticality.to_csv(paths["criticality"], index=False)
+    paths["perceived_safety"] = out / "tables" / "perceived_safety.csv"
+    pd.DataFrame(content.perceived_safety["by_condition"]).to_csv(paths["perceived_safety"], index=False)
     content.by_alpha.to_csv(paths["by_alpha"], index=False)
     content.failure_rate.to_csv(paths["failure_rate"], index=False)
     content.answers.to_csv(paths["answers"], index=False)
@@ -405,6 +424,11 @@ def _table(header: list[str], rows: list[list[str]], left: int = 1, cls: str = "
     return f'<table class="{cls}"><thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>'
 
 
+def _count(n) -> str:
+    """A count as a table prints it: a whole number ("4", never "4.0"), "–" where there is none."""
+    return tx.MISSING if n is None or (isinstance(n, float) and np.isnan(n)) else str(int(n))
+
+
 def _mse(m, se, unit: str = "") -> str:
     if not tx.is_number(m):
         return tx.MISSING
@@ -417,11 +441,12 @@ def _by_alpha_table(block: pd.DataFrame) -> str:
     rows = []
     for r in block.itertuples(index=False):
         r = r._asdict()
-        rows.append([condition_label(r["alpha"]), str(r["n_trials"]), str(r["n_participants"]),
+        rows.append([condition_label(r["alpha"]), _count(r["n_trials"]), _count(r["n_participants"]),
                      _mse(r["human_reward_mean"], r["human_reward_se"]), _mse(r["robot_reward_mean"],
                                                                               r["robot_reward_se"]),
                      *[f"{_mse(r[f'{a}_merge_time_mean_s'], r[f'{a}_merge_time_se_s'])} "
-                       f"({r[f'{a}_success_n']}/{r[f'{a}_merge_participants']})" for a in AGENTS]])
+                       f"({_count(r[f'{a}_success_n'])}/{_count(r[f'{a}_merge_participants'])})"
+                       for a in AGENTS]])
     return _table(header, rows, cls="by-alpha")
 
 
@@ -432,10 +457,10 @@ def _failure_table(block: pd.DataFrame) -> str:
     for r in block.itertuples(index=False):
         r = r._asdict()
         a = "all" if r["alpha"] == ALL else condition_label(r["alpha"])
-        cells = [f"{tx.pct(r[f'{k}_rate'])} ({r[k]})" if r["n_trials"] else tx.MISSING
+        cells = [f"{tx.pct(r[f'{k}_rate'])} ({_count(r[k])})" if r["n_trials"] else tx.MISSING
                  for k in ("human_failed", "robot_failed", "both_failed", "collision")]
-        causes = " / ".join(str(r.get(f"collision_{w}", 0)) for w in ("robot", "human", "both"))
-        rows.append([a, str(r["n_trials"]), str(r["n_participants"]), *cells, causes])
+        causes = " / ".join(_count(r.get(f"collision_{w}", 0)) for w in ("robot", "human", "both"))
+        rows.append([a, _count(r["n_trials"]), _count(r["n_participants"]), *cells, causes])
     return _table(header, rows, cls="failure-rate")
 
 
@@ -445,8 +470,9 @@ def _answers_table(block: pd.DataFrame, q: Question) -> str:
     for r in block.itertuples(index=False):
         r = r._asdict()
         n = r["n_answered"]
-        cells = [f"{r[f'n_{o.value}']} ({tx.pct(r[f'n_{o.value}'] / n)})" if n else tx.MISSING for o in q.options]
-        rows.append([condition_label(r["alpha"]), str(n), str(r["n_participants"]), *cells])
+        cells = [f"{_count(r[f'n_{o.value}'])} ({tx.pct(r[f'n_{o.value}'] / n)})" if n else tx.MISSING
+                 for o in q.options]
+        rows.append([condition_label(r["alpha"]), _count(n), _count(r["n_participants"]), *cells])
     return _table(header, rows, cls="answers")
 
 
@@ -540,7 +566,7 @@ def _adaptive_text(stats_block: dict, protocol: Protocol, content: ReportContent
 
 
 def _exclusions_html(study: AnalysedStudy) -> str:
-    rows = [[s.description, s.rule, str(s.trials), str(s.participants)] for s in study.exclusions]
+    rows = [[s.description, s.rule, _count(s.trials), _count(s.participants)] for s in study.exclusions]
     table = _table(["rule", "id", "trials excluded", "participants excluded entirely"], rows, left=2,
                    cls="exclusions")
     exported = tx.trials_text(study.n_trials_exported, study.n_participants_exported).replace(" from ", " of ")
@@ -572,6 +598,85 @@ def _cross_check_html(cc: dict) -> str:
 _VIEW_TITLES = {"top-down": "Top-down view", "first-person": "First-person view"}
 
 
+def _stat(x, digits: int = 2) -> str:
+    return tx.num(x, digits) if tx.is_number(x) else tx.MISSING
+
+
+def _criticality_html(content: ReportContent, figs: list[fg.SavedFigure]) -> list[str]:
+    """Measured criticality per view and condition, and Q2 (perceived safety) against it."""
+    dist, ps = content.criticality, content.perceived_safety
+    parts = ["<h2 id=\"criticality\">Criticality: measured and perceived safety</h2>",
+             '<p class="note">Surrogate safety measures of each trial, from its ticks (docs/task_model.md, '
+             "\"Criticality measures\"): minimum time to collision (TTC) and time headway while one car follows the "
+             "other in one lane band, post-encroachment time (PET) where their lane changes cross, minimum lateral "
+             "and longitudinal gaps, maximum deceleration rate to avoid a crash (DRAC). Median [quartiles] over the "
+             "trials in which the measure exists (n in brackets, of the trials with measures).</p>"]
+    if ps["n_without_measures"]:
+        parts.append(f'<p class="warn">{ps["n_without_measures"]} analysed trial(s) have no criticality measures '
+                     "(stored before them; `merge-study migrate` computes them from the stored ticks) and are left "
+                     "out of this section.</p>")
+    for view in dict.fromkeys(dist["view"]):
+        block = dist[dist["view"] == view]
+        if view != crit.ALL:
+            parts.append(f"<h3>{_e(_VIEW_TITLES.get(view, view))}</h3>")
+        header = ["α", "trials (with measures)", *[f"{label} [{unit}]" for _, label, unit in crit.MEASURES],
+                  f"TTC < {crit.TTC_CRITICAL_S:g} s"]
+        rows = []
+        for level in dict.fromkeys(block["alpha"]):
+            rs = {r["measure"]: r for r in block[block["alpha"] == level].to_dict("records")}
+            first = rs[crit.COLUMNS[0]]
+            cells = []
+            for col in crit.COLUMNS:
+                r = rs[col]
+                cells.append(tx.MISSING if not r["n_defined"] else
+                             f"{_stat(r['median'])} [{_stat(r['q1'])}, {_stat(r['q3'])}] ({_count(r['n_defined'])})")
+            share = first.get("ttc_critical_share")
+            rows.append([ALL if level == crit.ALL else condition_label(level),
+                         f"{_count(first['n_trials'])} ({_count(first['n_computed'])})", *cells,
+                         f"{tx.pct(share)} ({_count(first['n_ttc_critical'])})" if tx.is_number(share) else tx.MISSING])
+        parts.append(_table(header, rows, cls="criticality"))
+    parts.append("<h3>Perceived safety against measured risk</h3>")
+    parts.append(f'<p class="note">Measured risk: the {_e(ps["risk"])}. Q2\'s option values run from “No” to '
+                 "“Yes”, so a positive Spearman ρ means the trials the participants called safer were the less "
+                 "critical ones. 95 % CI by Fisher's z (SE √(1.06 / (n − 3)), Fieller et al. 1957). "
+                 "tables/perceived_safety.csv and stats.json \"criticality\" hold every number.</p>")
+    rows = []
+    for view, r in ps["by_view"].items():
+        rows.append([ALL if view == crit.ALL else _VIEW_TITLES.get(view, view), _count(r["n"]),
+                     _count(r["n_participants"]), _stat(r["rho"], 3),
+                     f"[{_stat(r['ci_low'], 3)}, {_stat(r['ci_high'], 3)}]", _stat(r["p"], 4), _stat(r["q2_mean"]),
+                     _stat(r["risk_ttc_median_s"]), r["reason"] or ""])
+    parts.append(_table(["view", "trials", "participants", "Spearman ρ", "95 % CI", "p", "mean Q2",
+                         "median time margin [s]", "note"], rows, cls="perceived-safety"))
+    rows = [[ALL if r["view"] == crit.ALL else _VIEW_TITLES.get(r["view"], r["view"]), condition_label(r["alpha"]),
+             _count(r["n"]), _stat(r["rho"], 3), f"[{_stat(r['ci_low'], 3)}, {_stat(r['ci_high'], 3)}]",
+             _stat(r["p"], 4), _stat(r["q2_mean"]), _stat(r["risk_ttc_median_s"])] for r in ps["by_condition"]]
+    parts.append(_table(["view", "α", "trials", "Spearman ρ", "95 % CI", "p", "mean Q2", "median time margin [s]"],
+                        rows, left=2, cls="perceived-safety-by-alpha"))
+    m = ps["view_moderation"]
+    if m["status"] == "ok":
+        ref, other = m["views"]
+        verdict = ("does" if m["p"] is not None and m["p"] < content.level else "does not detectably")
+        parts.append(f'<p id="view-moderation">Does the view change how well perceived safety tracks measured risk? '
+                     f"Linear mixed model {_e(m['model'])} (REML, {m['n_obs']} trials of {m['n_groups']} "
+                     "participants): "
+                     f"the slope of Q2 on the time margin is {_stat(m['slope_reference'], 3)} per s in the "
+                     f"{_e(ref)} view and {_stat(m['slope_other'], 3)} per s in the {_e(other)} view; the difference "
+                     f"(interaction) {_stat(m['interaction'], 3)} (SE {_stat(m['interaction_se'], 3)}, 95 % CI "
+                     f"[{_stat(m['ci_low'], 3)}, {_stat(m['ci_high'], 3)}]), z = {_stat(m['z'])}, p = "
+                     f"{_stat(m['p'], 4)}: the view {verdict} change it at the {content.level:g} level"
+                     f"{'' if m['converged'] else ' (the fit did not converge: read with care)'}.</p>")
+    else:
+        parts.append(f'<p class="note" id="view-moderation">The view\'s effect on how well perceived safety tracks '
+                     f"measured risk was not tested: {_e(m['reason'])}.</p>")
+    parts.append('<p class="note">The model treats Q2\'s values as an interval scale, linear in the time margin '
+                 "within each view, with a normal random intercept per participant and normal residuals; with the "
+                 "view within participants the two views' correlations are not independent, so Fisher's comparison "
+                 "of two correlations is not used.</p>")
+    parts.extend(_img(f) for f in figs)
+    return parts
+
+
 def _by_view_html(protocol: Protocol, content: ReportContent) -> list[str]:
     """The split by view: each view's measures, failure rates and answers per alpha, and the paper's tests
     run on that view's trials alone."""
@@ -580,7 +685,7 @@ def _by_view_html(protocol: Protocol, content: ReportContent) -> list[str]:
              "below holds the tables and the paper's tests on one view's trials alone (tables/*_by_view.csv, "
              "stats.json \"by_view\").</p>"]
     parts.append(_table(["view", "trials", "participants"],
-                        [[_VIEW_TITLES.get(v, v), str(b.n_trials), str(b.n_participants)]
+                        [[_VIEW_TITLES.get(v, v), _count(b.n_trials), _count(b.n_participants)]
                          for v, b in content.by_view.items()], cls="counts"))
     for v, b in content.by_view.items():
         parts.append(f'<h3 id="view-{_e(v)}">{_e(_VIEW_TITLES.get(v, v))}</h3>')
@@ -617,7 +722,7 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
     parts.append(_exclusions_html(study))
     per_road = content.failure_rate[content.failure_rate["alpha"] == ALL]
     parts.append(_table(["road", "trials", "participants"],
-                        [[_road_title(r.road_length_m), str(r.n_trials), str(r.n_participants)]
+                        [[_road_title(r.road_length_m), _count(r.n_trials), _count(r.n_participants)]
                          for r in per_road.itertuples(index=False)], cls="counts"))
     parts.append('<p class="note">Merge time is the time of an agent\'s last entry into its goal lane and exists '
                  "only for trials in which the agent succeeded (it was in its goal lane when it reached the end of "
@@ -658,6 +763,8 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
                  "collision is the car whose own move closed the last gap the other could not have escaped "
                  "(docs/task_model.md).</p>")
     parts.append(_img(figs["failure"][0]))
+
+    parts.extend(_criticality_html(content, figs["criticality"]))
 
     parts.append("<h2 id=\"answers\">Questionnaire</h2>")
     answers_pooled = content.answers[content.answers["road_length_m"] == ALL]

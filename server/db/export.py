@@ -85,9 +85,9 @@ _CRITICALITY = (
     _c("min_time_headway_s", "float", "s", "minimum time headway, net (bumper to bumper): min gap / the rear "
        "car's speed over the ticks in one band (Vogel 2003's headway less L / speed); empty: never in one band "
        "with a moving rear car"),
-    _c("pet_s", "float", "s", "post-encroachment time at the merge: the least time between one car's footprint "
-       "covering a stretch of the lane boundary while crossing it and the other's covering the same stretch "
-       "(Allen et al. 1978); 0: both at once; empty: their crossings never shared a stretch"),
+    _c("pet_s", "float", "s", "post-encroachment time at the merge: the least time between one car leaving a point "
+       "of the road and the other reaching it (any tick of each whose footprints overlap; Allen et al. 1978); 0: "
+       "both at once (a collision); empty: the cars never covered the same piece of road"),
     _c("min_lateral_gap_m", "float", "m", "minimum lateral gap |dx| - W over the ticks the cars were side by side "
        "(|dy| < L); negative: the footprints overlapped (a collision) by that much"),
     _c("min_longitudinal_gap_m", "float", "m", "minimum longitudinal gap |dy| - L over the ticks in one band; "

@@ -20,23 +20,26 @@ of length ``L`` and width ``W`` whose centres are at ``(y, x)`` with speed ``v``
 - **minimum lateral gap** ``min |dx| - W`` over the ticks side by side; **minimum longitudinal gap**
   ``min |dy| - L`` over the ticks in one band (signed: negative is the depth of an overlap, a
   collision);
-- **post-encroachment time at the merge** (PET): the conflict area is the stretch of a lane boundary
-  that both cars' footprints covered while crossing it (a footprint crosses the boundary at
-  ``x = k w`` when ``|x - k w| < W / 2``; its patch of the boundary is ``y +- L/2``); PET is the least
-  time between one car covering a point of that stretch and the other covering it:
-  ``min |t_i - t_j|`` over tick pairs whose crossings of the same boundary have overlapping patches
-  (``|y_i - y_j| < L``). 0 when both cover it at once (a collision on the boundary).
+- **post-encroachment time at the merge** (PET): the conflict area is the part of the road both cars'
+  footprints covered (the intersection of the areas they swept); PET is the least time between one car
+  leaving a point of it and the other reaching that point: ``min |t_i - t_j|`` over a tick ``i`` of
+  the human and a tick ``j`` of the robot whose footprints overlap (``|y_i - y_j| < L`` and
+  ``|x_i - x_j| < W``). The cars start side by side in different lanes, so every such overlap is
+  where one of them changed into a lane the other drove in: the merge. 0 when both cover a point at
+  once (a collision); at the ticks' resolution (``dt``).
 
-Only ticks with both cars on the road count. A measure whose situation never arose is None (e.g. the
-cars were never in one band closing: no TTC). The minimum lateral gap always exists for a trial
-with ticks (both cars start side by side at tick 0), so a stored trial whose ``min_lateral_gap_m`` is
-NULL has no measures computed (stored before them).
+Only ticks with both cars on the road count (for PET: each car's ticks on the road). A measure
+whose situation never arose is None (e.g. the cars were never in one band closing: no TTC). The
+minimum lateral gap always exists for a trial with ticks (both cars start side by side at tick 0),
+so a stored trial whose ``min_lateral_gap_m`` is NULL has no measures computed (stored before them).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
+
+import numpy as np
 
 from server.sim.model import CarState, TaskModel
 
@@ -79,23 +82,20 @@ def _max(a: float | None, b: float) -> float:
 def criticality(model: TaskModel, ticks: Sequence) -> Criticality:
     """The measures over `ticks` (objects with `t` and `human`, `robot` CarStates or None, as
     server.sim.trial.Tick); see the module docstring."""
-    L, W, w = model.car_length, model.car_width, model.lane_width
-    boundaries = [k * w for k in range(1, model.lanes)]
+    L, W = model.car_length, model.car_width
     ttc = headway = lat = lon = drac = None
-    # per boundary, each car's crossings: (t, y)
-    crossings: dict[str, list[list[tuple[float, float]]]] = {"human": [[] for _ in boundaries],
-                                                            "robot": [[] for _ in boundaries]}
+    tracks: dict[str, list[tuple[float, float, float]]] = {"human": [], "robot": []}  # (t, y, x) on the road
     for tk in ticks:
         h, r = tk.human, tk.robot
+        t = float(tk.t)
+        if h is not None:
+            tracks["human"].append((t, float(h[0]), float(h[1])))
+        if r is not None:
+            tracks["robot"].append((t, float(r[0]), float(r[1])))
         if h is None or r is None:
             continue
         h, r = CarState(*h), CarState(*r)
-        t = float(tk.t)
         dx, dy = abs(h.x - r.x), abs(h.y - r.y)
-        for agent, car in (("human", h), ("robot", r)):
-            for b, x_b in enumerate(boundaries):
-                if abs(car.x - x_b) < W / 2:
-                    crossings[agent][b].append((t, car.y))
         if dy < L:
             lat = _min(lat, dx - W)
         if dx < W:
@@ -110,11 +110,11 @@ def criticality(model: TaskModel, ticks: Sequence) -> Criticality:
                     ttc = _min(ttc, gap / closing)
                     drac = _max(drac, closing * closing / (2 * gap))
     pet = None
-    for b in range(len(boundaries)):
-        for th, yh in crossings["human"][b]:
-            for tr, yr in crossings["robot"][b]:
-                if abs(yh - yr) < L:
-                    pet = _min(pet, abs(th - tr))
+    if tracks["human"] and tracks["robot"]:
+        hu, ro = np.asarray(tracks["human"]), np.asarray(tracks["robot"])  # every pair of ticks at once
+        overlap = ((np.abs(hu[:, None, 1] - ro[None, :, 1]) < L) & (np.abs(hu[:, None, 2] - ro[None, :, 2]) < W))
+        if overlap.any():
+            pet = float(np.abs(hu[:, None, 0] - ro[None, :, 0])[overlap].min())
     return Criticality(min_ttc_s=ttc, min_time_headway_s=headway, pet_s=pet, min_lateral_gap_m=lat,
                        min_longitudinal_gap_m=lon, max_drac_mps2=drac)
 

@@ -42,7 +42,10 @@ def test_a_faster_follower_in_the_same_lane(model: TaskModel):
     assert c.min_time_headway_s == pytest.approx(last_gap / v_f)
     assert c.min_longitudinal_gap_m == pytest.approx(last_gap)
     assert c.min_lateral_gap_m is None  # never side by side
-    assert c.pet_s is None  # nobody crossed the lane boundary
+    # PET: the follower reaches where the leader was; at tick i it is at 2.8 i, the leader at tick j at
+    # 20 + 2 j; footprints overlap when |0.8 i + 2 (i - j) - 20| < L, first with i - j = 4 (i = 9, j = 5);
+    # i - j = 3 would need i > 11.25, past the last tick
+    assert c.pet_s == pytest.approx(4 * DT)
 
 
 def test_a_slower_follower_has_a_headway_but_no_ttc(model):
@@ -62,8 +65,8 @@ def test_side_by_side_in_their_lanes(model):
 
 
 def test_pet_at_the_merge(model):
-    # the human crosses the boundary (x = 4 m, |x - 4| < 0.9) at ticks 2 and 3 around y = 50 m; the robot
-    # crosses the other way at ticks 7 and 8, 3 m further on (patches overlap: 3 < L); elsewhere far apart
+    # the human crosses the boundary at ticks 2 and 3 around y = 50 m; the robot crosses the other way at
+    # ticks 7 and 8, 3 m further on (their footprints of ticks 3 and 7 overlap); elsewhere far apart
     hx = [2.0, 2.0, 3.5, 4.5, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0]
     rx = [6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 6.0, 4.4, 3.3, 2.0]
     hy = [0.0, 0.0, 50.0, 50.5, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0]
@@ -71,7 +74,7 @@ def test_pet_at_the_merge(model):
     c = criticality(model, ticks([(y, x, 0.0) for y, x in zip(hy, hx, strict=True)],
                                  [(y, x, 0.0) for y, x in zip(ry, rx, strict=True)]))
     assert c.pet_s == pytest.approx(7 * DT - 3 * DT)
-    # the same crossings 6 m apart along the road (>= L): the patches do not overlap, no conflict area
+    # the same crossings 6 m further along the road (>= L): the footprints never overlap, no conflict area
     ry2 = [100.0] * 7 + [56.6, 56.6, 80.0]
     c2 = criticality(model, ticks([(y, x, 0.0) for y, x in zip(hy, hx, strict=True)],
                                   [(y, x, 0.0) for y, x in zip(ry2, rx, strict=True)]))
@@ -89,9 +92,17 @@ def test_ticks_with_a_car_off_the_road_do_not_count(model):
 def test_an_overlap_gives_negative_gaps(model):
     c = criticality(model, ticks([(10.0, 2.0, 5.0)], [(13.0, 3.0, 5.0)]))
     assert c.min_lateral_gap_m == pytest.approx(1.0 - W) and c.min_longitudinal_gap_m == pytest.approx(3.0 - L)
-    assert c.pet_s is None  # neither footprint crosses the boundary (|x - 4| >= 0.9)
-    both_on_boundary = criticality(model, ticks([(10.0, 4.0, 5.0)], [(12.0, 3.5, 5.0)]))
-    assert both_on_boundary.pet_s == 0.0
+    assert c.pet_s == 0.0  # both on the same piece of road at once
+
+
+def test_pet_where_one_car_drives_where_the_other_was(model):
+    # the robot drives the left lane (x = 6) to y = 50 at ticks 0..5, then is far ahead; the human changes
+    # into the left lane and reaches y = 48 at tick 9: it covers the robot's footprint of tick 5
+    robot = [(10.0 * k, 6.0, 10.0) for k in range(6)] + [(200.0, 2.0, 10.0)] * 4
+    human = [(0.0, 2.0, 0.0)] * 8 + [(44.0, 5.0, 10.0), (48.0, 6.0, 10.0)]
+    c = criticality(model, ticks(human, robot))
+    # overlaps: human 9 (48, 6) with robot 5 (50, 6) -> 4 ticks; human 8 (44, 5) with robot 4 (40): 4 m -> 4
+    assert c.pet_s == pytest.approx(4 * DT)
 
 
 # --- random sequences against an independent implementation -------------------------------------------
@@ -100,8 +111,13 @@ def reference(ticks_: list[T]) -> dict:
     """The definitions of docs/task_model.md over numpy arrays (written apart from the module)."""
     both = [k for k in ticks_ if k.human is not None and k.robot is not None]
     if not both:
-        return dict.fromkeys(MEASURES)
-    t = np.array([k.t for k in both])
+        out = dict.fromkeys(MEASURES)
+        hs = [k for k in ticks_ if k.human is not None]
+        rs = [k for k in ticks_ if k.robot is not None]
+        pets = [abs(a.t - b.t) for a in hs for b in rs
+                if abs(a.human.y - b.robot.y) < L and abs(a.human.x - b.robot.x) < W]
+        out["pet_s"] = min(pets) if pets else None
+        return out
     h = np.array([k.human for k in both], dtype=float)
     r = np.array([k.robot for k in both], dtype=float)
     dx, dy = np.abs(h[:, 1] - r[:, 1]), np.abs(h[:, 0] - r[:, 0])
@@ -117,14 +133,14 @@ def reference(ticks_: list[T]) -> dict:
     def pick(fn, mask, values):
         return float(fn(values[mask])) if mask.any() else None
 
-    on_h = np.abs(h[:, 1] - LANE) < W / 2
-    on_r = np.abs(r[:, 1] - LANE) < W / 2
-    pairs = np.abs(h[on_h, 0][:, None] - r[on_r, 0][None, :]) < L
-    dt = np.abs(t[on_h][:, None] - t[on_r][None, :])
+    # PET: every pair (a tick of the human, a tick of the robot, each on the road) whose footprints overlap
+    hs = [(k.t, *k.human) for k in ticks_ if k.human is not None]
+    rs = [(k.t, *k.robot) for k in ticks_ if k.robot is not None]
+    pets = [abs(th - tr) for th, yh, xh, _ in hs for tr, yr, xr, _ in rs if abs(yh - yr) < L and abs(xh - xr) < W]
     return {
         "min_ttc_s": pick(np.min, closing_ok, np.divide(gap, closing, where=closing_ok, out=np.full_like(gap, np.inf))),
         "min_time_headway_s": pick(np.min, moving, np.divide(gap, v_rear, where=moving, out=np.full_like(gap, np.inf))),
-        "pet_s": float(dt[pairs].min()) if pairs.any() else None,
+        "pet_s": min(pets) if pets else None,
         "min_lateral_gap_m": pick(np.min, side, dx - W),
         "min_longitudinal_gap_m": pick(np.min, band, gap),
         "max_drac_mps2": pick(np.max, closing_ok,
