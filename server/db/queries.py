@@ -27,6 +27,9 @@ Trials
   outcome again is a no-op; an abort is a no-op too (a late abort never overwrites a result: look at
   the returned ``trial.outcome``); any other outcome raises `TrialAlreadyEnded`. ``result=None`` with
   ``outcome="aborted"`` ends a trial whose runner is gone: rewards and duration from its stored ticks.
+  The criticality measures (server/sim/criticality.py) are the result's, else computed from the stored ticks.
+- `stored_criticality(s, trial_id)`: the measures from the stored ticks; `backfill_criticality(s, study=None)`
+  fills them in for ended trials stored before them.
 - `record_response(s, trial, *, q1, q2, response_time_s) -> Response`: validates against the
   protocol's questionnaire (`InvalidAnswer`); the same answer again returns the stored row, a
   different one raises `DuplicateAnswer`.
@@ -36,6 +39,8 @@ Trials
 Admin page
 - `participant_progress(s, study) -> list[ParticipantProgress]`
 - `condition_counts(s, study, *, include_practice=False, include_simulated=False) -> list[ConditionCount]`
+- `condition_criticality(s, study, ...) -> {(road, alpha, rule): CriticalitySummary}`: the same trials'
+  criticality measures (median min TTC, share below 1.5 s, median PET, DRAC and longitudinal gap)
 - `create_admin(s, username, password_hash) -> Admin`, `admin_by_username(s, username)`
 """
 
@@ -45,6 +50,7 @@ import functools
 import json
 import math
 import secrets
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -65,6 +71,8 @@ from server.db.models import (
     Trial,
     utcnow,
 )
+from server.sim.criticality import MEASURES, TTC_CRITICAL_S, Criticality, criticality
+from server.sim.model import CarState, TaskModel
 from server.sim.trial import OUTCOMES, TrialResult
 from server.sim.trial import Tick as SimTick
 from study_protocol.loader import protocol_from_json, protocol_hash, protocol_json
@@ -320,6 +328,7 @@ def tick_row(trial_id: int, tick: SimTick) -> dict:
                planner_exact=_opt_bool(planner.get("exact")), planner_nodes=_opt_int(planner.get("nodes")),
                safety_override=_opt_bool(planner.get("safety_override")),
                safety_rejected=planner.get("safety_rejected"),
+               safety_response=planner.get("safety_response"),
                planner_replayable=_opt_bool(planner.get("replayable")),
                tiebreak_state=planner.get("tiebreak_state"),
                estimate_mean=_opt_float(planner.get("estimate_mean")),
@@ -361,6 +370,11 @@ def finish_trial(s: Session, trial_id: int, result: TrialResult | None, *, outco
                          .where(Tick.trial_id == trial_id)).one()
         values = dict(human_reward=float(sums[0] or 0.0), robot_reward=float(sums[1] or 0.0),
                       duration_s=float(sums[2] or 0.0), collision=bool(sums[4] or 0))
+    crit = result.criticality if result is not None and result.criticality is not None else None
+    if crit is None:  # no result (or one made without the measures): from the stored ticks
+        crit = stored_criticality(s, trial_id)
+    if crit is not None:
+        values.update(crit.as_dict())
     s.flush()
     done = s.execute(
         update(Trial).where(Trial.id == trial_id, Trial.outcome.is_(None))
@@ -374,6 +388,50 @@ def finish_trial(s: Session, trial_id: int, result: TrialResult | None, *, outco
         raise TrialAlreadyEnded(f"trial {trial_id} (index {trial.index}) already ended as {trial.outcome!r}; "
                                 f"not changed to {final!r}")
     return trial
+
+
+@dataclass(frozen=True)
+class _StoredTick:
+    t: float
+    human: CarState | None
+    robot: CarState | None
+
+
+def stored_criticality(s: Session, trial_id: int) -> Criticality | None:
+    """The trial's criticality measures (server/sim/criticality.py) from its stored ticks and its
+    study's protocol; None for a trial without ticks (or no such trial)."""
+    trial = s.get(Trial, trial_id)
+    if trial is None:
+        return None
+    rows = s.execute(select(Tick.t, Tick.human_y, Tick.human_x, Tick.human_v, Tick.robot_y, Tick.robot_x,
+                            Tick.robot_v).where(Tick.trial_id == trial_id).order_by(Tick.tick)).all()
+    if not rows:
+        return None
+
+    def car(y, x, v) -> CarState | None:
+        return None if y is None or x is None or v is None else CarState(float(y), float(x), float(v))
+
+    ticks = [_StoredTick(float(r[0]), car(*r[1:4]), car(*r[4:7])) for r in rows]
+    return criticality(TaskModel.from_protocol(get_protocol(trial.participant.study)), ticks)
+
+
+def backfill_criticality(s: Session, study: Study | None = None) -> int:
+    """Compute and store the measures of every ended trial (of `study`, else of all) stored before them
+    (``min_lateral_gap_m`` NULL, which every computed trial with ticks has); returns how many were
+    filled. Idempotent: a filled trial is never written again."""
+    q = select(Trial.id).where(Trial.outcome.is_not(None), Trial.min_lateral_gap_m.is_(None)).order_by(Trial.id)
+    if study is not None:
+        q = q.join(Participant).where(Participant.study_id == study.id)
+    filled = 0
+    for trial_id in list(s.scalars(q)):
+        crit = stored_criticality(s, trial_id)
+        if crit is None or crit.min_lateral_gap_m is None:
+            continue
+        s.execute(update(Trial).where(Trial.id == trial_id, Trial.min_lateral_gap_m.is_(None))
+                  .values(**crit.as_dict()).execution_options(synchronize_session=False))
+        filled += 1
+    s.flush()
+    return filled
 
 
 def _check_answer(column: str, question: Question, value) -> None:
@@ -528,6 +586,50 @@ def condition_counts(s: Session, study: Study, *, include_practice: bool = False
     return out
 
 
+@dataclass(frozen=True)
+class CriticalitySummary:
+    """The criticality measures of one condition's ended trials (server/sim/criticality.py)."""
+
+    trials: int  # ended trials with the measures computed
+    ttc_trials: int  # of them, trials with a min TTC (the cars closed in one band)
+    min_ttc_median_s: float | None  # median min TTC over the ttc_trials
+    ttc_critical: int  # trials whose min TTC was below TTC_CRITICAL_S
+    ttc_critical_share: float | None  # ttc_critical / trials
+    pet_median_s: float | None  # median PET at the merge over the trials that have one
+    max_drac_median_mps2: float | None  # median max DRAC over the trials that have one
+    min_longitudinal_gap_median_m: float | None  # median over the trials that have one
+
+
+def _median(values: list[float]) -> float | None:
+    return float(statistics.median(values)) if values else None
+
+
+def condition_criticality(s: Session, study: Study, *, include_practice: bool = False,
+                          include_simulated: bool = False) -> dict[tuple[float, float, str | None], CriticalitySummary]:
+    """Per condition (road length, alpha, adaptive rule), the same trials as `condition_counts`: the
+    summary of the criticality measures of those that ended with them computed."""
+    q = (select(Trial.road_length_m, Trial.alpha, Trial.adaptive_rule, Trial.min_ttc_s, Trial.pet_s,
+                Trial.max_drac_mps2, Trial.min_longitudinal_gap_m)
+         .join(Participant).where(Participant.study_id == study.id, Participant.withdrawn_at.is_(None),
+                                  Trial.outcome.is_not(None), Trial.min_lateral_gap_m.is_not(None)))
+    if not include_practice:
+        q = q.where(Trial.practice.is_(False))
+    if not include_simulated:
+        q = q.where(Participant.simulated.is_(False), Participant.pilot.is_(False))
+    groups: dict[tuple, list] = {}
+    for road, alpha, rule, *measures in s.execute(q):
+        groups.setdefault((road, alpha, rule), []).append(measures)
+    out = {}
+    for key, rows in groups.items():
+        ttc, pet, drac, lon = ([r[i] for r in rows if r[i] is not None] for i in range(4))
+        critical = sum(t < TTC_CRITICAL_S for t in ttc)
+        out[key] = CriticalitySummary(trials=len(rows), ttc_trials=len(ttc), min_ttc_median_s=_median(ttc),
+                                      ttc_critical=critical, ttc_critical_share=critical / len(rows),
+                                      pet_median_s=_median(pet), max_drac_median_mps2=_median(drac),
+                                      min_longitudinal_gap_median_m=_median(lon))
+    return out
+
+
 def create_admin(s: Session, username: str, password_hash: str) -> Admin:
     if not username or not password_hash:
         raise ValueError("an admin needs a username and a password hash")
@@ -546,12 +648,16 @@ def count_admins(s: Session) -> int:
 
 
 __all__ = [
-    "ANSWER_COLUMNS", "ConditionCount", "DuplicateAnswer", "DuplicateParticipant", "InvalidAnswer",
-    "ParticipantProgress", "TrialAlreadyEnded", "add_ticks", "admin_by_username", "complete_participant",
-    "condition_counts", "count_admins", "create_admin", "create_participant", "create_study", "events_of",
+    "ANSWER_COLUMNS", "MEASURES", "ConditionCount", "CriticalitySummary", "DuplicateAnswer", "DuplicateParticipant",
+    "InvalidAnswer",
+    "ParticipantProgress", "TrialAlreadyEnded", "add_ticks", "admin_by_username", "backfill_criticality",
+    "complete_participant",
+    "condition_counts", "condition_criticality", "count_admins", "create_admin", "create_participant",
+    "create_study", "events_of",
     "finish_trial", "get_protocol", "list_studies", "log_event", "participant_by_external_id",
     "participant_by_public_id", "participant_by_token", "participant_progress", "questions", "record_consent",
     "record_demographics", "record_response", "schedule_of", "set_step", "set_study_status", "start_trial",
+    "stored_criticality",
     "study_by_id", "study_by_link_token", "tick_row", "ticks_of", "touch", "trial_by_index", "trials_of",
     "unfinished_trials",
 ]

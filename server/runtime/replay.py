@@ -63,6 +63,9 @@ TRIAL_COLUMNS: dict[str, str] = {
     "outcome": OUTPUT, "collision": OUTPUT, "collision_cause": OUTPUT, "human_success": OUTPUT,
     "robot_success": OUTPUT, "human_merge_time_s": OUTPUT, "robot_merge_time_s": OUTPUT, "human_reward": OUTPUT,
     "robot_reward": OUTPUT, "duration_s": OUTPUT,
+    # its criticality measures (server/sim/criticality.py)
+    "min_ttc_s": OUTPUT, "min_time_headway_s": OUTPUT, "pet_s": OUTPUT, "min_lateral_gap_m": OUTPUT,
+    "min_longitudinal_gap_m": OUTPUT, "max_drac_mps2": OUTPUT,
     "started_at": NEITHER, "ended_at": NEITHER, "node_id": NEITHER,
 }
 
@@ -75,7 +78,7 @@ TICK_COLUMNS: dict[str, str] = {
     "human_action": OUTPUT, "robot_action": OUTPUT, "human_reward": OUTPUT, "robot_reward": OUTPUT,
     "collision": OUTPUT, "world_collision": OUTPUT,
     "planner_value": OUTPUT, "planner_exact": OUTPUT, "planner_nodes": OUTPUT,
-    "safety_override": OUTPUT, "safety_rejected": OUTPUT,
+    "safety_override": OUTPUT, "safety_rejected": OUTPUT, "safety_response": OUTPUT,
     "estimate_mean": OUTPUT, "estimate": OUTPUT, "estimate_updated": OUTPUT, "robot_alpha": OUTPUT,
     "planner_replayable": RECORD, "tiebreak_state": RECORD,
     "planner_elapsed_ms": NEITHER, "estimator_ms": NEITHER,  # wall-clock timing
@@ -86,7 +89,7 @@ TICK_RECORD: tuple[str, ...] = tuple(c for c, kind in TICK_COLUMNS.items() if ki
 TRIAL_OUTPUTS: tuple[str, ...] = tuple(c for c, kind in TRIAL_COLUMNS.items() if kind == OUTPUT)
 # What a budget-cut paper-mode call found (wall-clock dependent): not compared at such a tick.
 SEARCH_OUTPUTS: tuple[str, ...] = ("planner_value", "planner_exact", "planner_nodes", "safety_override",
-                                   "safety_rejected")
+                                   "safety_rejected", "safety_response")
 # The start draw's columns and the TrialSpec fields they store.
 SPEC_COLUMNS: dict[str, str] = {
     "index": "index", "practice": "practice", "road_length_m": "road_length_m", "alpha": "alpha",
@@ -298,7 +301,8 @@ def _trial_outputs(result) -> dict:
                 human_merge_time_s=None if result.human.merge_time_s is None else float(result.human.merge_time_s),
                 robot_merge_time_s=None if result.robot.merge_time_s is None else float(result.robot.merge_time_s),
                 human_reward=float(result.human.reward), robot_reward=float(result.robot.reward),
-                duration_s=float(result.duration_s))
+                duration_s=float(result.duration_s),
+                **(result.criticality.as_dict() if result.criticality is not None else {}))
 
 
 def _check_start(stored: StoredTrial) -> Difference | None:
