@@ -11,6 +11,10 @@ action as the server maps them, the planner drives the robot), `add_ticks`, `fin
 Ray tasks run the same parts away from the database (`simulate_participant`) and this process stores
 what they return through the same flow (`store_shard`).
 
+Several human models (`--human gap,keep`): participant k of the run drives with model k mod n, in the
+order given (the command's list), and its row records its model (the label `virtual:MODEL` and, for
+the collaborative model, its `human_alpha`); both engines assign them alike.
+
 Reproducible: the study seed is `--seed`, every participant's public id (the key of its schedule) is
 derived from the seed, the human model with its parameters, the world and the participant's number,
 and every trial seeds the robot (as the server does) and the driver and response model from the
@@ -139,23 +143,42 @@ def track_of(ticks: list[Tick]) -> list[TrackPoint]:
 
 # --- the main process: the study and its participants ----------------------------------------
 
-def prepare(db: Database, protocol: Protocol | None, *, participants: int, human: HumanSpec, world: str,
-            seed: int, study_id: int | None = None) -> tuple[int, list[int]]:
-    """Create the study (or take `study_id`) and its virtual participants; their ids, in order."""
+def humans_list(human: HumanSpec | list[HumanSpec] | tuple[HumanSpec, ...]) -> list[HumanSpec]:
+    """The human models of a run, in order (one model: a list of one)."""
+    humans = [human] if isinstance(human, HumanSpec) else list(human)
+    if not humans:
+        raise VirtualStudyError("--human names no model")
+    return humans
+
+
+def assign(humans: list[HumanSpec], participants: int) -> list[HumanSpec]:
+    """The human model of each participant of a run: participant k gets `humans[k % len(humans)]`."""
+    return [humans[k % len(humans)] for k in range(participants)]
+
+
+def prepare(db: Database, protocol: Protocol | None, *, participants: int,
+            human: HumanSpec | list[HumanSpec], world: str, seed: int,
+            study_id: int | None = None) -> tuple[int, list[int]]:
+    """Create the study (or take `study_id`) and its virtual participants; their ids, in order.
+    With several human models, participant k of this run gets model k mod n (`assign`)."""
     if participants < 1:
         raise VirtualStudyError("--participants must be at least 1")
     if world not in WORLDS:
         raise VirtualStudyError(f"--world must be one of {', '.join(WORLDS)}")
-    if human.model not in DRIVERS:
-        raise VirtualStudyError(f"unknown human model {human.model!r}; expected one of {', '.join(DRIVERS)}")
+    humans = humans_list(human)
+    for h in humans:
+        if h.model not in DRIVERS:
+            raise VirtualStudyError(f"unknown human model {h.model!r}; expected one of {', '.join(DRIVERS)}")
     with db.session() as s:
         if study_id is None:
             if protocol is None:
                 raise VirtualStudyError("a new study needs a protocol")
             # closed: a virtual study takes no people through its link
-            reflex = "reflex on" if human.params.get("reflex") else "reflex off"
+            reflexes = {bool(h.params.get("reflex")) for h in humans}
+            reflex = "reflex mixed" if len(reflexes) > 1 else ("reflex on" if reflexes.pop() else "reflex off")
+            models = ",".join(dict.fromkeys(h.model for h in humans))
             study = queries.create_study(s, protocol, seed=seed, status="closed",
-                                         name=f"virtual study (seed {seed}, {human.model}, {reflex})")
+                                         name=f"virtual study (seed {seed}, {models}, {reflex})")
             first = 0
         else:
             study = queries.study_by_id(s, study_id)
@@ -164,7 +187,7 @@ def prepare(db: Database, protocol: Protocol | None, *, participants: int, human
             first = s.scalar(select(func.count()).select_from(Participant)
                              .where(Participant.study_id == study.id)) or 0
         ids = []
-        for number in range(first, first + participants):
+        for number, human in zip(range(first, first + participants), assign(humans, participants), strict=True):
             public_id = participant_public_id(seed, human, world, number)
             if queries.participant_by_public_id(s, public_id) is not None:
                 raise VirtualStudyError(
@@ -336,12 +359,11 @@ def store_shard(db: Database, shard: Shard, protocol: Protocol, world_kind: str)
 # --- the local worker processes --------------------------------------------------------------------
 
 class _Worker:
-    """The state of one worker process: its database, its world, the model of its human."""
+    """The state of one worker process: its database, its world (each participant brings its human)."""
 
-    def __init__(self, db_url: str, world: str, human: HumanSpec, response: ResponseModel, progress):
+    def __init__(self, db_url: str, world: str, response: ResponseModel, progress):
         self.db = Database(db_url, pool_size=1)
         self.world_kind = world
-        self.human = human
         self.response = response
         self.progress = progress
         self._world: World | None = None
@@ -360,8 +382,8 @@ class _Worker:
         if self.progress is not None:
             self.progress.put(msg)
 
-    def run_participant(self, participant_id: int) -> dict:
-        """Walk one participant through the flow, storing each step as it is taken."""
+    def run_participant(self, participant_id: int, human: HumanSpec) -> dict:
+        """Walk one participant, driven by `human`, through the flow, storing each step as it is taken."""
         cpu_start = time.process_time()
         with self.db.session() as s:
             p = s.get(Participant, participant_id)
@@ -369,7 +391,7 @@ class _Worker:
             public_id = p.public_id
         model = TaskModel.from_protocol(protocol)
         world = self.world_for(protocol)
-        driver = self.human.make(protocol)
+        driver = human.make(protocol)
         store_start(self.db, participant_id, person_of(public_id))
         outcomes: Counter = Counter()
         while (begun := begin_next(self.db, participant_id, protocol, self.world_kind)) is not None:
@@ -385,14 +407,14 @@ class _Worker:
 _worker: _Worker | None = None
 
 
-def _init_worker(db_url: str, world: str, human: HumanSpec, response: ResponseModel, progress) -> None:
+def _init_worker(db_url: str, world: str, response: ResponseModel, progress) -> None:
     global _worker
-    _worker = _Worker(db_url, world, human, response, progress)
+    _worker = _Worker(db_url, world, response, progress)
 
 
-def _run_participant(participant_id: int) -> dict:
+def _run_participant(job: tuple[int, HumanSpec]) -> dict:
     assert _worker is not None, "the worker was not initialised"
-    return _worker.run_participant(participant_id)
+    return _worker.run_participant(*job)
 
 
 @dataclass
@@ -404,7 +426,11 @@ class VirtualStudyResult:
     seconds: float  # wall-clock time of the runs [s]
     jobs: int
     cpu_seconds: float = 0.0  # CPU time of the workers running participants [s]
-    human_params: dict = field(default_factory=dict)  # every parameter of the driver model, defaults too
+    human_params: dict = field(default_factory=dict)  # every parameter of the (first) driver model, defaults too
+    # every model of the run, in order, with all its parameters: {"model", "params"}
+    humans: list[dict] = field(default_factory=list)
+    # the model of each participant, in the order of participant_ids
+    participant_models: list[str] = field(default_factory=list)
     engine: str = "local"
     store_seconds: float = 0.0  # ray: the main process's time storing the shards [s]
 
@@ -434,7 +460,8 @@ def ray_engine():
     return virtual_ray
 
 
-def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: int, human: HumanSpec,
+def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: int,
+                      human: HumanSpec | list[HumanSpec],
                       world: str = "sumo", seed: int = 0, jobs: int | None = None, study_id: int | None = None,
                       response: ResponseModel | None = None,
                       on_progress: Callable[[int, int], None] | None = None,
@@ -445,21 +472,25 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
     returning shards that this process stores; server/bots/virtual_ray.py), on a local Ray with
     `jobs` CPUs, the cluster at `address`, or the Ray this process is already connected to.
     `on_progress(done, total)` is called in this process after every trial (total counts trials).
+    `human`: one model, or a list: participant k of the run gets model k mod n (`assign`).
     """
     if engine not in ENGINES:
         raise VirtualStudyError(f"--engine must be one of {', '.join(ENGINES)}")
     if address is not None and engine != "ray":
         raise VirtualStudyError("--address is the address of a Ray cluster: it needs --engine ray")
     jobs = max(1, min(int(jobs or os.cpu_count() or 1), participants))
-    human_params = human.make(protocol or _study_protocol(db_url, study_id)).params()  # refuses bad ones early
+    humans = humans_list(human)
+    proto_for_params = protocol or _study_protocol(db_url, study_id)
+    params = [h.make(proto_for_params).params() for h in humans]  # refuses bad ones early
     # Ray is reached before the database is touched: a Ray that cannot be had leaves no participant behind
     ray_run = ray_engine().RayRun(address, jobs) if engine == "ray" else None
     try:
         db = Database(db_url)
         try:
             db.upgrade()
-            sid, ids = prepare(db, protocol, participants=participants, human=human, world=world, seed=seed,
+            sid, ids = prepare(db, protocol, participants=participants, human=humans, world=world, seed=seed,
                                study_id=study_id)
+            assigned = assign(humans, len(ids))
             with db.session() as s:
                 per_participant = len(flow.schedule(s.get(Participant, ids[0])))
         finally:
@@ -468,9 +499,10 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
         start = time.perf_counter()
         store_seconds = 0.0
         if ray_run is None:
-            summaries = _run_local(db_url, ids, jobs, world, human, response or ResponseModel(), total, on_progress)
+            summaries = _run_local(db_url, ids, jobs, world, assigned, response or ResponseModel(), total,
+                                   on_progress)
         else:
-            summaries, store_seconds = ray_run.run(db_url, ids, world, human, response or ResponseModel(), total,
+            summaries, store_seconds = ray_run.run(db_url, ids, world, assigned, response or ResponseModel(), total,
                                                    on_progress)
             jobs = max(1, min(ray_run.cpus, len(ids)))
         seconds = time.perf_counter() - start
@@ -482,18 +514,21 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
         outcomes.update(summary["outcomes"])
     return VirtualStudyResult(study_id=sid, participant_ids=ids, trials=sum(outcomes.values()),
                               outcomes=dict(outcomes), seconds=seconds, jobs=jobs,
-                              cpu_seconds=sum(x["cpu_s"] for x in summaries), human_params=human_params,
+                              cpu_seconds=sum(x["cpu_s"] for x in summaries), human_params=params[0],
+                              humans=[{"model": h.model, "params": p} for h, p in zip(humans, params, strict=True)],
+                              participant_models=[h.model for h in assigned],
                               engine=engine, store_seconds=store_seconds)
 
 
-def _run_local(db_url: str, ids: list[int], jobs: int, world: str, human: HumanSpec, response: ResponseModel,
-               total: int, on_progress: Callable[[int, int], None] | None) -> list[dict]:
-    """The participants in `jobs` spawned worker processes, each writing to the database itself."""
+def _run_local(db_url: str, ids: list[int], jobs: int, world: str, humans: list[HumanSpec],
+               response: ResponseModel, total: int, on_progress: Callable[[int, int], None] | None) -> list[dict]:
+    """The participants in `jobs` spawned worker processes, each writing to the database itself;
+    participant `ids[k]` driven by `humans[k]`."""
     ctx = mp.get_context("spawn")
     progress = ctx.Queue()
     done = 0
-    with ctx.Pool(jobs, initializer=_init_worker, initargs=(db_url, world, human, response, progress)) as pool:
-        pending = pool.map_async(_run_participant, ids, chunksize=1)
+    with ctx.Pool(jobs, initializer=_init_worker, initargs=(db_url, world, response, progress)) as pool:
+        pending = pool.map_async(_run_participant, list(zip(ids, humans, strict=True)), chunksize=1)
         while True:
             try:
                 progress.get(timeout=0.2)

@@ -94,10 +94,11 @@ class RayRun:
             ray.shutdown()
         self.owned = False
 
-    def run(self, db_url: str, ids: list[int], world: str, human: HumanSpec, response: ResponseModel, total: int,
-            on_progress: Callable[[int, int], None] | None) -> tuple[list[dict], float]:
-        """Run the participants `ids` as tasks and store their shards as they arrive; the per-participant
-        summaries and the seconds spent storing."""
+    def run(self, db_url: str, ids: list[int], world: str, humans: list[HumanSpec], response: ResponseModel,
+            total: int, on_progress: Callable[[int, int], None] | None) -> tuple[list[dict], float]:
+        """Run the participants `ids` as tasks (participant `ids[k]` driven by `humans[k]`, as the local
+        engine does) and store their shards as they arrive; the per-participant summaries and the
+        seconds spent storing."""
         db = Database(db_url)
         progress = Queue(actor_options={"num_cpus": 0}) if on_progress is not None else None
         protocols: dict[int, tuple[Protocol, ray.ObjectRef]] = {}
@@ -117,7 +118,7 @@ class RayRun:
         try:
             refs: dict[ray.ObjectRef, int] = {}
             with db.session() as s:
-                for pid in ids:
+                for pid, human in zip(ids, humans, strict=True):
                     p = s.get(Participant, pid)
                     if p.study_id not in protocols:
                         proto = flow.protocol_of(p)

@@ -16,7 +16,7 @@ from server.cli import app
 
 HumanOpt = Annotated[str, typer.Option(
     "--human", help="driver model: collaborative, selfish, gap, keep (or merge); a comma-separated list "
-                    "is cycled through the participants")]
+                    "is cycled through the participants (participant k gets model k mod n, in the order given)")]
 DelayOpt = Annotated[float | None, typer.Option("--delay-s", help="reaction delay, in s (default 0.3)")]
 NoiseOpt = Annotated[float | None, typer.Option("--noise", help="probability of a random action per tick (default 0)")]
 SelfishnessOpt = Annotated[float | None, typer.Option(
@@ -206,8 +206,6 @@ def virtual_study(
     humans = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
                      min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
                      reflex=reflex_value(reflex), reflex_ttc_s=reflex_ttc_s)
-    if len(humans) != 1:
-        raise _fail("the virtual study takes one --human model")
     if world not in ("sumo", "kinematic"):
         raise _fail("--world must be sumo or kinematic")
     if study is not None and (protocol is not None or safety is not None):
@@ -219,9 +217,10 @@ def virtual_study(
 
     db_url = _url(db)
     jobs = jobs or os.cpu_count() or 1
+    human_names = ",".join(h.model for h in humans)
 
     def run(on_progress):
-        return run_virtual_study(db_url, proto, participants=participants, human=humans[0], world=world,
+        return run_virtual_study(db_url, proto, participants=participants, human=humans, world=world,
                                  seed=seed, jobs=jobs, study_id=study, on_progress=on_progress,
                                  engine=engine.value, address=address)
 
@@ -233,7 +232,7 @@ def virtual_study(
             columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("trials"),
                        TimeRemainingColumn())
             with Progress(*columns, console=Console(stderr=True)) as bar:
-                task = bar.add_task(f"virtual study ({humans[0].model}, {world})", total=None)
+                task = bar.add_task(f"virtual study ({human_names}, {world})", total=None)
                 result = run(lambda done, total: bar.update(task, completed=done, total=total))
         else:
             result = run(None)
@@ -242,7 +241,12 @@ def virtual_study(
     from server.cli.analysis_cmd import report_command
 
     analyse = report_command(db=db_url, study_id=result.study_id, include_simulated=True, out="report")
-    typer.echo(json.dumps({"db": db_url.rsplit("@", 1)[-1], "human": humans[0].model, "params": result.human_params,
-                           "world": world, "seed": seed, **result.as_dict(), "report_command": analyse}))
+    # one model: "human" and "params" as before; several: "human" lists them and "humans" holds each
+    # model's parameters; "participant_models" is the model of each participant, in order
+    which = ({"human": humans[0].model, "params": result.human_params} if len(humans) == 1
+             else {"human": human_names, "humans": result.humans})
+    typer.echo(json.dumps({"db": db_url.rsplit("@", 1)[-1], **which, "world": world, "seed": seed,
+                           **result.as_dict(), "participant_models": result.participant_models,
+                           "report_command": analyse}))
     # stderr: stdout is the JSON summary. Simulated participants are analysed only when asked for.
     typer.echo(f"Analyse it: {analyse}", err=True)

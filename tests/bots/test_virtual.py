@@ -121,3 +121,33 @@ def test_a_rerun_into_the_same_database_is_refused(four, protocol):
     with db.session() as s:
         assert len(s.scalars(select(Study)).all()) == 1  # nothing was left behind
     db.dispose()
+
+
+def test_a_list_of_human_models_is_cycled_through_the_participants(four, tmp_path):
+    """`--human collaborative,gap`: participant k drives with model k mod 2, recorded on its row; each
+    is the participant a run of its model alone gives at that number (same public id, same trials)."""
+    url = f"sqlite:///{tmp_path / 'mixed.sqlite'}"
+    proc = subprocess.run([sys.executable, "-m", "server", "virtual-study", "--participants", "3",
+                           "--human", "collaborative, gap", "--human-alpha", "0.7", "--world", "kinematic",
+                           "--seed", "21", "--db", url, "--jobs", "2", "--no-progress"],
+                          capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["human"] == "collaborative,gap" and summary["participants"] == 3
+    assert summary["participant_models"] == ["collaborative", "gap", "collaborative"]
+    assert [h["model"] for h in summary["humans"]] == ["collaborative", "gap"]
+    assert summary["humans"][0]["params"]["selfishness"] == 0.7 and "selfishness" not in summary["humans"][1]["params"]
+    collaborative = HumanSpec("collaborative", {"selfishness": 0.7})
+    specs = [collaborative, HumanSpec("gap"), collaborative]
+    db = Database(url)
+    with db.session() as s:
+        study = s.scalars(select(Study)).one()
+        assert "collaborative,gap" in study.name
+        rows = [(p.label, p.human_alpha, p.public_id, p.step) for p in study.participants]
+    db.dispose()
+    assert rows == [(f"virtual:{h.model}", h.alpha, participant_public_id(21, h, "kinematic", k), "debrief")
+                    for k, h in enumerate(specs)]
+    # participant 1 is the second participant of the gap-only run of the same seed, trial for trial
+    mixed, gap_only = _contents(url), _contents(four[0])
+    gap_id = participant_public_id(21, HumanSpec("gap"), "kinematic", 1)
+    assert mixed[gap_id] == gap_only[gap_id]

@@ -61,15 +61,19 @@ def local_ray():
     ray.shutdown()
 
 
+MODELS = [HumanSpec("gap"), HumanSpec("keep")]
+
+
 @pytest.fixture(scope="module")
 def both(local_ray, protocol, tmp_path_factory):
-    """The same small study (2 participants, human `gap`, kinematic world, seed 31) by each engine."""
+    """The same small study (2 participants, humans `gap,keep`: one each, kinematic world, seed 31) by each
+    engine."""
     tmp = tmp_path_factory.mktemp("ray")
     runs = {}
     for engine in ("local", "ray"):
         url = f"sqlite:///{tmp / f'{engine}.sqlite'}"
         calls: list[tuple[int, int]] = []
-        result = run_virtual_study(url, protocol, participants=2, human=HumanSpec("gap"), world="kinematic",
+        result = run_virtual_study(url, protocol, participants=2, human=MODELS, world="kinematic",
                                    seed=31, jobs=2, engine=engine, on_progress=lambda d, t, c=calls: c.append((d, t)))
         runs[engine] = (url, result, calls)
     return runs
@@ -81,7 +85,13 @@ def test_ray_stores_the_same_study_as_the_local_engine_trial_for_trial(both):
     assert on_ray.outcomes == local.outcomes and sum(on_ray.outcomes.values()) == 38
     assert on_ray.store_seconds > 0 and on_ray.cpu_seconds > 0
     a, b = stored_study(local_url), stored_study(ray_url)
-    assert set(a) == set(b) == {participant_public_id(31, HumanSpec("gap"), "kinematic", n) for n in range(2)}
+    # participant k drives model k mod 2 on either engine, recorded on its row (label, in "participant")
+    ids = [participant_public_id(31, h, "kinematic", n) for n, h in enumerate(MODELS)]
+    assert set(a) == set(b) == set(ids)
+    assert on_ray.participant_models == local.participant_models == ["gap", "keep"]
+    assert [b[i]["participant"] for i in ids] == [a[i]["participant"] for i in ids]
+    assert [
+        b[i]["participant"][_columns(Participant).index("label")] for i in ids] == ["virtual:gap", "virtual:keep"]
     for public_id in a:
         assert len(b[public_id]["trials"]) == 19
         assert all(t["answer"] is not None and len(t["ticks"]) >= 2 for t in b[public_id]["trials"])
@@ -124,7 +134,7 @@ def test_a_failing_task_is_one_error_and_stores_nothing_of_its_participant(local
     _, ids = prepare(db, protocol, participants=1, human=HumanSpec("gap"), world="kinematic", seed=5)
     run = RayRun(None, 2)
     with pytest.raises(VirtualStudyError, match=r"failed on Ray: ValueError: unknown world 'flat'"):
-        run.run(url, ids, "flat", HumanSpec("gap"), ResponseModel(), 19, None)
+        run.run(url, ids, "flat", [HumanSpec("gap")], ResponseModel(), 19, None)
     run.close()
     assert ray.is_initialized()  # not ours to shut down
     with db.session() as s:
