@@ -15,6 +15,11 @@ limit while `paused`) is retried with the page's back-off (0.5, 1, 2, 4, 5 s), a
 network errors and 5xx replies; a bot gives up after 12 failures in a row, where a person would keep
 trying. Close 4000 (replaced by another connection) and 4404 (unknown participant) stop it.
 
+A participant who left the study (step `withdrawn`: they withdrew, or `removed`: the experimenter
+deleted their data) ends the bot's session where it is, as an end of the study and not an error: the
+drive running then is closed with 4411 and stored aborted by the server, the bot fetches the state and
+returns its result with that step (`BotResult.left`); the other bots go on.
+
 The driver models need the task model's dynamics, which `hello` does not carry: the bot takes them
 from its own protocol file (default: the paper's) with the geometry and tick of `hello`.
 
@@ -61,9 +66,13 @@ MAX_FAILURES = 12  # failed attempts in a row before the bot gives up
 PAUSED_SLACK_S = 15.0  # waiting while paused: the grace period plus this
 
 CLOSE_TRIAL_OVER, CLOSE_REPLACED, CLOSE_UNKNOWN, CLOSE_NOT_DRIVING, CLOSE_FINISHED = 1000, 4000, 4404, 4409, 4410
+CLOSE_WITHDRAWN = 4411
 
+# where a session ends: the debrief, declined consent, screened out after the demographics, or the
+# participant left the study (withdrew, or their data were deleted: LEFT_STEPS)
+LEFT_STEPS = ("withdrawn", "removed")
+FINAL_STEPS = ("debrief", "declined", "screened_out", *LEFT_STEPS)
 
-FINAL_STEPS = ("debrief", "declined", "screened_out")
 
 class BotError(RuntimeError):
     """The session could not be played (the message says where it stopped)."""
@@ -89,10 +98,17 @@ class TrialLog:
 @dataclass
 class BotResult:
     token: str
-    step: str  # where the session ended: debrief (or declined, or screened_out by the protocol's eligibility)
+    # where the session ended: debrief (or declined, or screened_out by the protocol's eligibility, or
+    # withdrawn / removed: the participant left the study while the bot played it)
+    step: str
     completion_code: str | None
     trials: list[TrialLog] = field(default_factory=list)
     seconds: float = 0.0
+
+    @property
+    def left(self) -> bool:
+        """The participant left the study (withdrew, or their data were deleted) before its end."""
+        return self.step in LEFT_STEPS
 
     def as_dict(self) -> dict:
         return {"token": self.token, "step": self.step, "completion_code": self.completion_code,
@@ -219,7 +235,6 @@ class SessionBot:
         return location.rsplit("/p/", 1)[1].split("?")[0]
 
     # --- the session --------------------------------------------------------------------------
-    # where a session ends: the debrief, declined consent, or screened out after the demographics
     async def run(self) -> BotResult:
         start = time.monotonic()
         person = np.random.default_rng(_sub_seed(self.seed, 0))
@@ -390,7 +405,9 @@ class SessionBot:
             code = ws.close_code
             if ended or code == CLOSE_TRIAL_OVER:
                 return "over"
-            if code in (CLOSE_NOT_DRIVING, CLOSE_FINISHED):
+            if code in (CLOSE_NOT_DRIVING, CLOSE_FINISHED, CLOSE_WITHDRAWN):
+                if code == CLOSE_WITHDRAWN and self._drive is not None and self._drive.log.outcome is None:
+                    self._drive.log.outcome = "aborted"  # the server stored the drive aborted
                 return "state"
             if code == CLOSE_REPLACED:
                 raise BotError("the driving socket was replaced by another connection of this participant") from None

@@ -128,7 +128,9 @@ def bot(
     quiet: Annotated[bool, typer.Option("--quiet", help="no progress lines on stderr")] = False,
 ) -> None:
     """Play whole participant sessions through the server's public HTTP and WebSocket protocol, as the
-    participant page does. Prints one JSON line per session; exits 1 if any session failed."""
+    participant page does. Prints one JSON line per session; exits 1 if any session failed, 0 otherwise
+    (a participant who withdrew, or whose data were deleted, ends that session at step withdrawn or
+    removed: a line on stderr says so, the other bots go on)."""
     from server.bots.client import BotError, run_bots, split_url
 
     humans = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
@@ -163,6 +165,10 @@ def bot(
         else:
             h = humans[j % len(humans)]
             typer.echo(json.dumps({"bot": j, "human": h.model, "params": h.make(proto).params(), **r.as_dict()}))
+            if r.left:
+                how = "withdrew from the study" if r.step == "withdrawn" else "was removed from the study"
+                typer.echo(f"bot {j}: its participant {how} (step {r.step}) after {len(r.trials)} trial(s); "
+                           f"session ended", err=True)
     if failed:
         raise typer.Exit(1)
 

@@ -87,3 +87,46 @@ def test_a_bad_reflex_value_is_refused(server, tmp_path):
     proc = _bot("--url", server.base + server.study_link, "--reflex", "maybe", cwd=tmp_path)
     assert proc.returncode == 2 and "'maybe' is not one of 'on', 'off'" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_withdrawn_participant_ends_its_bot_cleanly_and_the_other_bots_go_on(tmp_path):
+    """Two bots; one participant withdraws during a drive (its socket closes 4411): that bot ends at step
+    `withdrawn` with a line saying so, the other plays on to the debrief, and the command exits 0."""
+    import time
+
+    from sqlalchemy import select
+
+    from server.db.models import Participant, Trial
+
+    protocol = quick_protocol(trials=2, time_cap_s=8.0)
+    with live_server(tmp_path, protocol=protocol, world="kinematic", pool_size=2) as srv:
+        env = {k: v for k, v in os.environ.items() if k != "MERGE_STUDY_DB_URL"}
+        cli = subprocess.Popen([sys.executable, "-m", "server", "bot", "--url", srv.base + srv.study_link,
+                                "--human", "gap", "--participants", "2", "--quiet"], cwd=tmp_path, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            db = srv.db()
+            token, deadline = None, time.monotonic() + 120
+            while token is None and time.monotonic() < deadline and cli.poll() is None:
+                with db.session() as s:  # a drive that has begun and not ended
+                    token = s.scalar(select(Participant.token).join(Trial, Trial.participant_id == Participant.id)
+                                     .where(Trial.outcome.is_(None)).limit(1))
+                if token is None:
+                    time.sleep(0.05)
+            db.dispose()
+            assert token is not None, "no drive began"
+            r = httpx.post(f"{srv.base}/api/p/{token}/withdraw", json={"confirm": True}, timeout=30)
+            assert r.status_code == 200 and r.json()["step"] == "withdrawn", r.text
+            out, err = cli.communicate(timeout=240)
+        finally:
+            if cli.poll() is None:
+                cli.kill()
+                cli.communicate()
+    assert cli.returncode == 0, err
+    assert "Traceback" not in err and "BotError" not in err and "error" not in err, err
+    lines = {line["token"]: line for line in map(json.loads, out.strip().splitlines())}
+    assert len(lines) == 2 and lines[token]["step"] == "withdrawn" and lines[token]["completion_code"] is None
+    assert lines[token]["trials"] and lines[token]["trials"][-1]["outcome"] == "aborted"
+    (other,) = (line for t, line in lines.items() if t != token)
+    assert other["step"] == "debrief" and other["completion_code"] and len(other["trials"]) == 3
+    assert f"bot {lines[token]['bot']}: its participant withdrew from the study (step withdrawn)" in err
