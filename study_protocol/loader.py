@@ -10,6 +10,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from study_protocol.schema import Protocol
+from study_protocol.texts import describe_unknown, unknown_placeholders
 
 DEFAULT_PROTOCOL_PATH = Path(__file__).parent / "protocols" / "paper" / "protocol.toml"
 
@@ -62,6 +63,9 @@ def load_protocol(path: str | Path | None = None) -> Protocol:
             content[key] = text_path.read_text(encoding="utf-8")
         except FileNotFoundError as exc:
             raise ProtocolError(f"{path}: texts.{key}: file {text_path} not found") from exc
+        unknown = unknown_placeholders(content[key])
+        if unknown:  # study_protocol/texts.py: {drives}, {practice_drives}, {trials}
+            raise ProtocolError(f"{text_path}: texts.{key}: {describe_unknown(unknown)}")
     raw["text_content"] = content
     try:
         return Protocol.model_validate(raw)

@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session, object_session
 
 from server.db import queries
 from server.db.models import Node, Participant, Response, Trial, heartbeat_fresh, utcnow
+from study_protocol import texts as protocol_texts
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
 
@@ -267,7 +268,9 @@ def state(p: Participant, render_markdown) -> dict:
     }
     texts = {CONSENT: "consent", INSTRUCTIONS: "instructions", DEBRIEF: "debrief", SCREENED_OUT: "screened_out"}
     if p.step in texts:
-        out["text_html"] = render_markdown(proto.text_content.get(texts[p.step], ""))
+        # placeholders ({drives}, ...: study_protocol/texts.py) from this participant's schedule
+        counts = protocol_texts.values(len(sched), sum(1 for spec in sched if spec.practice))
+        out["text_html"] = render_markdown(protocol_texts.fill(proto.text_content.get(texts[p.step], ""), counts))
     if p.step == QUESTIONS:
         out["questions"] = [q.model_dump() for q in proto.questionnaire]
     if p.step == DEMOGRAPHICS:
