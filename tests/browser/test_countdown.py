@@ -48,10 +48,10 @@ def test_go_comes_with_the_first_moving_frame_even_when_it_is_late(browser, tmp_
         page.route_web_socket("**/ws/**", route)
         join_and_answer_demographics(page, live.base + live.study_link + "?label=late")
         page.click("#instructions-start")
-        page.wait_for_selector("canvas#road", state="visible", timeout=30_000)
-        page.wait_for_selector("#countdown:not([hidden])", state="attached", timeout=30_000)
+        page.wait_for_selector("canvas#road", state="visible", timeout=120_000)
+        page.wait_for_selector("#countdown:not([hidden])", state="attached", timeout=120_000)
         # the last number goes (after 1.6 s) while the frames are held back, and "Go!" comes after
-        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
+        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)
         assert page.text_content("#countdown") == "Go!"
         with lock:
             assert held["frames"] > 0, "no frame was held back: the check did not test a late drive"

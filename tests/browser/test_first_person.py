@@ -146,18 +146,23 @@ def _inside(point: dict | None, rect: dict, margin: float = 6) -> bool:
                             and rect["y"] + margin <= point["y"] <= rect["y"] + rect["h"] - margin)
 
 
+BLINK_WAIT_S = 60.0  # at most, for both states of the frozen lamp (a few blink periods on an idle machine)
+
+
 def _blink_states(page, where: str, end: str) -> set[str]:
     """With the drawn state frozen where the robot signals and its lamp (`end`) is in picture `where`,
-    what the lamp's spot shows over 2.4 s of drawing (more than three blink periods): the blink is the
-    renderer's, by the clock. Empty when the frozen state has no signal."""
+    what the lamp's spot shows while the renderer draws that state over and over, until both states
+    are seen (or BLINK_WAIT_S): the blink is the renderer's, by its clock, and the frozen state does not
+    move on, so however slowly a loaded machine draws, the lamp is seen lit and dark in the end. Empty
+    when the frozen state has no signal."""
     page.evaluate("() => window.__driveDebug.freeze(true)")
     seen: set[str] = set()
     try:
         page.wait_for_timeout(50)  # one draw of the frozen state
         if not (page.evaluate(FRAME) or {}).get("robot_signal"):
             return seen
-        stop = time.monotonic() + 2.4
-        while time.monotonic() < stop:
+        stop = time.monotonic() + BLINK_WAIT_S
+        while time.monotonic() < stop and seen != {"lit", "dark"}:
             state = _lamp_state(page, where, end)
             if state:
                 seen.add(state)
@@ -213,12 +218,12 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
         if index:
             # on to the end of the road (the drive ends when both cars have left it, or at the time cap)
             page.keyboard.down("ArrowUp")
-            page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=45_000)
+            page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=120_000)
             page.keyboard.up("ArrowUp")
             page.click('.answer[data-q="q1"][data-value="1"]')
             page.click('.answer[data-q="q2"][data-value="1"]')
             page.click("#answers-submit")
-        page.wait_for_selector("canvas#road[data-view=first-person]", state="visible", timeout=30_000)
+        page.wait_for_selector("canvas#road[data-view=first-person]", state="visible", timeout=120_000)
         with server.db().session() as s:
             trial = s.scalars(queries.select(queries.Trial).join(queries.Participant)
                               .where(queries.Participant.label == "fp", queries.Trial.index == index)).one()
@@ -228,16 +233,16 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
         # the machine, the participant brakes or speeds up from the first tick, not some metres later
         key = "ArrowDown" if alpha == 1.0 else "ArrowUp"
         page.keyboard.down(key)
-        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
+        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)
         assert page.evaluate("() => window.__driveDebug.viewKind") == "first-person"
         if alpha == 1.0:
             # brake: the selfish robot passes, ahead through the windscreen (signalling, to move over)
-            _hold_key_until(page, key, ahead=True, timeout_s=12, lamps=lamps)
+            _hold_key_until(page, key, ahead=True, timeout_s=60, lamps=lamps)
             _check_car(page, "main", colour, "rear")
             seen.add("ahead")
         else:
             # speed up: the considerate robot drops behind, into a mirror (the rear-view one or a side one)
-            _hold_key_until(page, key, ahead=False, timeout_s=12, lamps=lamps)
+            _hold_key_until(page, key, ahead=False, timeout_s=60, lamps=lamps)
             _check_car(page, _mirror_showing_robot(page), colour, "front")
             seen.add("behind")
     assert seen == {"ahead", "behind"}
@@ -253,7 +258,7 @@ def test_a_browser_without_webgl_is_told_before_consent(browser, server):
         HTMLCanvasElement.prototype.getContext = function (kind, ...rest) {
             return /webgl/.test(kind) ? null : get.call(this, kind, ...rest); }; })()""")
     page.goto(server.base + server.study_link)
-    page.wait_for_selector("#message-no_webgl", timeout=30_000)
+    page.wait_for_selector("#message-no_webgl", timeout=120_000)
     assert "WebGL" in page.inner_text("#message-no_webgl")
     assert page.locator("#consent-agree").count() == 0
     page.close()

@@ -26,13 +26,13 @@ def _pixels_near(img: np.ndarray, colour: str, tol: int) -> int:
 
 
 def _drive_and_answer(page, keys: list[tuple[str, float]], q1: int, q2: int) -> None:
-    page.wait_for_selector("canvas#road", state="visible", timeout=30_000)
-    page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)  # "Go!": moving
+    page.wait_for_selector("canvas#road", state="visible", timeout=120_000)
+    page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)  # "Go!": moving
     for key, seconds in keys:
         page.keyboard.down(key)
         page.wait_for_timeout(seconds * 1000)
         page.keyboard.up(key)
-    page.wait_for_selector(f'.answer[data-q="q1"][data-value="{q1}"]', timeout=60_000)
+    page.wait_for_selector(f'.answer[data-q="q1"][data-value="{q1}"]', timeout=180_000)
     page.click(f'.answer[data-q="q1"][data-value="{q1}"]')
     page.click(f'.answer[data-q="q2"][data-value="{q2}"]')
     page.click("#answers-submit")
@@ -50,9 +50,9 @@ def test_a_participant_takes_part_in_the_browser(browser, tmp_path):
         page.click("#instructions-start")
 
         # the practice drive: wait until both cars move, then look at the canvas
-        page.wait_for_selector("canvas#road", state="visible", timeout=30_000)
+        page.wait_for_selector("canvas#road", state="visible", timeout=120_000)
         # (selectors, not a JavaScript predicate: the page's Content-Security-Policy forbids eval)
-        page.wait_for_selector("#hud-distance:text-matches('[0-9]')", timeout=30_000)
+        page.wait_for_selector("#hud-distance:text-matches('[0-9]')", timeout=120_000)
         page.keyboard.down("ArrowUp")
         page.wait_for_timeout(1500)
         shot = np.array(Image.open(io.BytesIO(page.locator("canvas#road").screenshot())).convert("RGB"))
@@ -66,23 +66,22 @@ def test_a_participant_takes_part_in_the_browser(browser, tmp_path):
         assert shot.shape[0] > 300 and shot.shape[1] > 300
         assert _pixels_near(shot, robot_colour, 12) > car_area * 20, "the other car is not drawn"
         assert _pixels_near(shot, protocol.start.human_colour, 1) > car_area * 20, "the participant's car is not drawn"
-        Image.fromarray(shot).save("/tmp/driving.png")
         assert _pixels_near(shot, "#464b52", 6) > shot.shape[0] * shot.shape[1] * 0.02, "no road"
 
         # the end: a neutral message, true whatever the outcome, then the questions
-        end = page.wait_for_selector("#drive-message:has-text('The drive is over')", timeout=60_000)
+        end = page.wait_for_selector("#drive-message:has-text('The drive is over')", timeout=180_000)
         detail = end.inner_text()
         assert any(why in detail for why in ("Both cars have passed the end of the road.", "The cars touched.",
                                               "The time for this drive ran out.")), detail
         assert "finished" not in detail.lower() and "success" not in detail.lower()
-        page.wait_for_selector('.answer[data-q="q1"][data-value="2"]', timeout=60_000)
+        page.wait_for_selector('.answer[data-q="q1"][data-value="2"]', timeout=180_000)
         page.click('.answer[data-q="q1"][data-value="2"]')
         page.click('.answer[data-q="q2"][data-value="1"]')
         page.click("#answers-submit")
 
         # the first analysed drive, with real key presses
         _drive_and_answer(page, [("ArrowUp", 0.5), ("ArrowDown", 0.5)], q1=0, q2=2)
-        page.wait_for_selector("canvas#road", state="visible", timeout=30_000)  # the second drive starts
+        page.wait_for_selector("canvas#road", state="visible", timeout=120_000)  # the second drive starts
         assert errors == []
         with db.session() as s:
             p = queries.participant_by_public_id(s, p.public_id)

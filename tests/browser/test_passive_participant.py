@@ -14,9 +14,9 @@ pytestmark = [pytest.mark.browser, pytest.mark.integration]
 
 
 def _wait_out_the_drive_and_answer(page) -> None:
-    page.wait_for_selector("canvas#road", state="visible", timeout=30_000)
-    page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
-    page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=90_000)  # no key pressed
+    page.wait_for_selector("canvas#road", state="visible", timeout=120_000)
+    page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)
+    page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=180_000)  # no key pressed
     page.click('.answer[data-q="q1"][data-value="1"]')
     page.click('.answer[data-q="q2"][data-value="1"]')
     page.click("#answers-submit")

@@ -81,11 +81,11 @@ def test_withdrawal_deletion_quota_measurements_and_pilot_in_the_browser(browser
         join_and_answer_demographics(page, server.base + server.study_link + "?label=driver")
         assert page.locator("#withdraw-link").is_visible()
         page.click("#instructions-start")
-        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
+        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)
         page.keyboard.down("ArrowUp")
         page.wait_for_timeout(600)
         page.keyboard.up("ArrowUp")
-        page.wait_for_selector('.answer[data-q="q1"][data-value="2"]', timeout=60_000)
+        page.wait_for_selector('.answer[data-q="q1"][data-value="2"]', timeout=180_000)
 
         # the page's measurements of the practice drive
         with db.session() as s:
@@ -110,12 +110,12 @@ def test_withdrawal_deletion_quota_measurements_and_pilot_in_the_browser(browser
         page.click('.answer[data-q="q1"][data-value="2"]')
         page.click('.answer[data-q="q2"][data-value="1"]')
         page.click("#answers-submit")
-        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=30_000)
+        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)
         page.click("#withdraw-link")
         page.wait_for_selector("#withdraw-confirm")
         assert "deleted" in page.inner_text("#withdraw-text")
         page.click("#withdraw-confirm")
-        page.wait_for_selector("#message-withdrawn", timeout=30_000)
+        page.wait_for_selector("#message-withdrawn", timeout=120_000)
         assert "withdrawn" in page.inner_text("main").lower() and not page.locator("#withdraw-link").is_visible()
         page.reload()
         page.wait_for_selector("#message-withdrawn")

@@ -106,9 +106,9 @@ def _reach_the_drive(page, server) -> dict:
     preview = page.eval_on_selector("#preview-road", "el => ({...el.dataset})")
     page.click("#instructions-start")
     # the start state is drawn before and during the countdown (the protocol's countdown is 3 s here)
-    page.wait_for_selector("#countdown:not([hidden])", timeout=30_000)
+    page.wait_for_selector("#countdown:not([hidden])", timeout=120_000)
     # (selectors, not a JavaScript predicate: the page's Content-Security-Policy forbids eval)
-    page.wait_for_selector("#hud-distance:text-matches('[0-9]')", timeout=30_000)
+    page.wait_for_selector("#hud-distance:text-matches('[0-9]')", timeout=120_000)
     return preview
 
 

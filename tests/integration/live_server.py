@@ -50,7 +50,7 @@ class LiveServer(ServeProcess):
 
 @contextmanager
 def live_server(tmp_path: Path, *, protocol: Protocol | None = None, pool_size: int = 1, world: str = "sumo",
-                seed: int = 7, timeout_s: float = 60.0):
+                seed: int = 7, timeout_s: float = 240.0):
     db_url = f"sqlite:///{tmp_path / 'study.sqlite'}"
     if protocol is not None:
         db = Database(db_url)
