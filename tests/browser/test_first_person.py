@@ -24,6 +24,7 @@ FRAME = "() => window.__driveDebug?.frame ?? null"  # null once the drive's page
 GAP_M = 6.0  # the other car this far ahead or behind (centre to centre) is "ahead" or "behind"
 CAR_LENGTH_M = 5.0  # the protocol's car.length_m
 CLEAR_M = CAR_LENGTH_M + 1.0  # the other car this far ahead or behind is clear of the participant's
+ROAD_M = 400.0  # the drives' road
 FAR_M = 14.0  # ... and at most this far when the car is checked in its picture
 
 
@@ -32,15 +33,16 @@ def _rgb(colour: str) -> np.ndarray:
 
 
 def _first_person_protocol():
-    """Two short drives in the first-person view (no practice; a 3 s countdown, in which the test holds
-    its key down; a 25 s time cap at the latest), the cars
-    starting side by side, the participant's at 15 m/s and the robot's at 12: one with a selfish robot
+    """Two drives in the first-person view (no practice; a 3 s countdown, in which the test holds its key
+    down; a 400 m road, so that a drive is still running, and its picture drawn, while a slow machine
+    looks at the indicator: a drive that has ended draws no more; a 60 s time cap), the cars starting
+    side by side, the participant's at 15 m/s and the robot's at 12: one with a selfish robot
     (alpha 1), which does not hold back when the participant brakes, one with a considerate robot (alpha
     0.2), which lets a participant who speeds up pass (balanced: one of each, in either order)."""
-    p = quick_protocol(countdown_s=3, trials=2, alphas=[0.2, 1.0], practice_road_m=150.0, time_cap_s=25.0)
+    p = quick_protocol(countdown_s=3, trials=2, alphas=[0.2, 1.0], practice_road_m=ROAD_M, time_cap_s=60.0)
     return p.model_copy(update={
         "start": p.start.model_copy(update={"robot_speed_mean_mps": 12.0, "robot_speed_sd_mps": 0.0}),
-        "conditions": p.conditions.model_copy(update={"road_lengths_m": [150.0]}),
+        "conditions": p.conditions.model_copy(update={"road_lengths_m": [ROAD_M]}),
         "schedule": p.schedule.model_copy(update={"practice_trials": 0, "assignment": "balanced"}),
         "view": p.view.model_copy(update={"views": ["first-person"]}),
     })
@@ -101,44 +103,79 @@ def _lamp_state(page, where: str, end: str) -> str | None:
     return None
 
 
+# In the page, on every drawn picture until it finds one (or `stop`): the robot signalling, clear of the
+# participant's car (CLEAR_M ahead or behind, so that no part of that car hides its lamp) on the watched
+# side, with its lamp and the middle of that end of the car (6 px inside the picture: the car is in view,
+# not just the lamp's point at a picture's edge) in one of `pictures`. There it freezes the drawn state at
+# once and records the picture. Watched by the page itself, frame by frame, so that a loaded machine,
+# slow to answer the test, cannot let the moment pass between two looks.
+WATCH_LAMP = """([ahead, clear, pictures, end, halfLength, height]) => {
+    const d = window.__driveDebug;
+    const w = { frozen: null, stopped: false };
+    window.__lampWatch = w;
+    const inside = (p, r) => !!p && !!r && r.x + 6 <= p.x && p.x <= r.x + r.w - 6
+                                      && r.y + 6 <= p.y && p.y <= r.y + r.h - 6;
+    const look = () => {
+        if (w.stopped || w.frozen || window.__driveDebug !== d) return;
+        const f = d.frame, v = d.view;
+        if (f && f.robot && f.human && f.robot_signal && v) {
+            const gap = f.robot.y - f.human.y;
+            if ((gap > 0) === ahead && Math.abs(gap) >= clear) {
+                const faceY = f.robot.y + (end === "front" ? halfLength : -halfLength);
+                for (const where of pictures) {
+                    const p = v.lampPosition("robot", f.robot_signal, end);
+                    const lamp = p && v.project(p.x, p.y, p.height, where);
+                    if (lamp && inside(v.project(f.robot.x, faceY, height, where), v.rects[where])) {
+                        d.freeze(true);
+                        w.frozen = where;
+                        return;
+                    }
+                }
+            }
+        }
+        requestAnimationFrame(look);
+    };
+    requestAnimationFrame(look);
+}"""
+
+
 def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, lamps: set) -> None:
     """Hold `key` until the robot is GAP_M ahead of (ahead=True) or behind the participant's car. On the
-    way, while the robot signals clear of the participant's car (CLEAR_M ahead or behind, so that no part
-    of that car hides its lamp) with its lamp in a picture (its rear lamp through the windscreen when
-    ahead, its front lamp in a mirror when behind), add what the lamp's spot shows over time to `lamps`
-    (`_blink_states`), until both states are seen: the key stays held for that past GAP_M, up to FAR_M."""
+    way the page watches for the robot signalling clear of the participant's car with its lamp in a
+    picture (its rear lamp through the windscreen when ahead, its front lamp in a mirror when behind:
+    WATCH_LAMP) and freezes the drawing there; the test then adds what the lamp's spot shows over time to
+    `lamps` (`_blink_states`), until both states are seen: the key stays held for that past GAP_M, up to
+    FAR_M. `timeout_s` bounds the whole wait, which ends on the state, never on the clock."""
     pictures, end = (("main",), "rear") if ahead else (("rear", "left", "right"), "front")
+
+    def arm() -> None:
+        page.evaluate(WATCH_LAMP, [ahead, CLEAR_M, list(pictures), end, CAR_LENGTH_M / 2, 0.675])
+
     page.keyboard.down(key)
     try:
+        if lamps != {"lit", "dark"}:
+            arm()
         stop = time.monotonic() + timeout_s
         while time.monotonic() < stop:
+            where = page.evaluate("() => window.__lampWatch?.frozen ?? null")
+            if where and lamps != {"lit", "dark"}:
+                lamps |= _blink_states(page, where, end, frozen=True)
+                if lamps != {"lit", "dark"}:
+                    arm()  # that frozen state had lost its signal: watch for the next one
+                continue  # that took a while: look at the drive again
             f = page.evaluate(FRAME)
             if f and f.get("robot") and f.get("human"):
                 gap = f["robot"]["y"] - f["human"]["y"]
                 there = (gap > GAP_M) if ahead else (gap < -GAP_M)
                 watching = f.get("robot_signal") and lamps != {"lit", "dark"} and (gap > 0) == ahead
-                if watching and abs(gap) >= CLEAR_M and _watch_lamp(page, pictures, end, lamps):
-                    continue  # that took a while: look at the drive again
                 if there and (not watching or abs(gap) >= FAR_M):
                     return
             page.wait_for_timeout(60)
         raise AssertionError(f"the other car never got {'ahead' if ahead else 'behind'} with {key} held: {f}")
     finally:
         page.keyboard.up(key)
-
-
-def _watch_lamp(page, pictures: tuple[str, ...], end: str, lamps: set) -> bool:
-    """Add to `lamps` what the robot's signalling lamp (`end`) shows over time in the first of `pictures`
-    that has both it and the middle of that end of the car (6 px inside the picture: the car is in view,
-    not just the lamp's point at a picture's edge) (`_blink_states`); False when no picture has them."""
-    for where in pictures:
-        look = _look(page, where, end)
-        rect = page.evaluate("([w]) => window.__driveDebug.view.rects[w]", [where])
-        _go_on(page)
-        if look and look[end] and _inside(look["centre"], rect):
-            lamps |= _blink_states(page, where, end)
-            return True
-    return False
+        page.evaluate("""() => { const w = window.__lampWatch;
+            if (w) { w.stopped = true; if (w.frozen) window.__driveDebug?.freeze(false); } }""")
 
 
 def _inside(point: dict | None, rect: dict, margin: float = 6) -> bool:
@@ -149,13 +186,14 @@ def _inside(point: dict | None, rect: dict, margin: float = 6) -> bool:
 BLINK_WAIT_S = 60.0  # at most, for both states of the frozen lamp (a few blink periods on an idle machine)
 
 
-def _blink_states(page, where: str, end: str) -> set[str]:
+def _blink_states(page, where: str, end: str, frozen: bool = False) -> set[str]:
     """With the drawn state frozen where the robot signals and its lamp (`end`) is in picture `where`,
     what the lamp's spot shows while the renderer draws that state over and over, until both states
     are seen (or BLINK_WAIT_S): the blink is the renderer's, by its clock, and the frozen state does not
     move on, so however slowly a loaded machine draws, the lamp is seen lit and dark in the end. Empty
-    when the frozen state has no signal."""
-    page.evaluate("() => window.__driveDebug.freeze(true)")
+    when the frozen state has no signal. `frozen`: the page froze it already (WATCH_LAMP)."""
+    if not frozen:
+        page.evaluate("() => window.__driveDebug.freeze(true)")
     seen: set[str] = set()
     try:
         page.wait_for_timeout(50)  # one draw of the frozen state
