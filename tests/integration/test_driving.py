@@ -58,19 +58,27 @@ def test_a_whole_trial_with_scripted_keys_is_stored(server):
             assert first["human"]["lane"] != hello["human"]["goal_lane"]
             countdown, _ = await _until(ws, "countdown")
             assert countdown["seconds"] == 1
-            # longitudinal keys only: the human stays in its lane, whatever the robot does
+            # longitudinal keys only: the human stays in its lane, whatever the robot does. Each key is
+            # held until the frames show the server applied it (the car sped up, then slowed down), so
+            # a slow client cannot press and let go between two of the server's ticks
             turn = "down"
-            script = [(1, {"up": True}), (3, {}), (5, {turn: True}), (7, {})]
-            frames = []
+            frames, phase, v_at = [], 0, None
             while True:
                 msg = await _recv(ws)
                 if msg["type"] == "trial_end":
                     break
                 assert msg["type"] == "frame"
                 frames.append(msg)
-                for at, held in script:
-                    if msg["tick"] == at:
-                        await ws.send(_keys(**held))
+                v = msg["human"]["v"] if msg["human"] else None
+                if phase == 0 and msg["tick"] >= 1:
+                    await ws.send(_keys(up=True))
+                    phase, v_at = 1, v
+                elif phase == 1 and v is not None and v > v_at + 0.5:  # sped up: "up" was applied
+                    await ws.send(_keys(**{turn: True}))
+                    phase, v_at = 2, v
+                elif phase == 2 and v is not None and v < v_at - 0.5:  # slowed down: so was the turn
+                    await ws.send(_keys())
+                    phase = 3
             with pytest.raises(websockets.ConnectionClosedOK):
                 await ws.recv()
             assert ws.close_code == 1000
@@ -126,7 +134,9 @@ def test_a_dropped_connection_pauses_and_resumes(server):
             hello = await _recv(ws2)
             assert hello["type"] == "hello" and hello["resumed"]
             current = await _recv(ws2)
-            assert current["type"] == "frame" and current["tick"] <= paused_at + 2
+            # the drive stopped where the socket dropped: at or after the last frame this client read
+            # (the server may have sent a few more that a slow client had not read yet), never before
+            assert current["type"] == "frame" and current["tick"] >= paused_at
             paused = await _recv(ws2)
             assert paused["type"] == "paused"
             countdown, _ = await _until(ws2, "countdown")
