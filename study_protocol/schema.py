@@ -54,6 +54,17 @@ class Planner(_Strict):
     )
 
 
+class Responsibility(_Strict):
+    """The numbers of the rules of responsibility (docs/task_model.md, "Who caused a collision"): who
+    caused a collision (server/sim/attribution.py) and what the robot's safety layer keeps
+    (server/planning/safety.py). The accelerations are the task model's one `dynamics.accel_mps2`."""
+
+    response_time_s: float = Field(1.0, ge=0, le=5, description="response time rho: how long a driver takes "
+                                   "to answer another car's cut-in or braking [s]")
+    lookahead_s: float = Field(2.0, gt=0, le=10, description="the robot's proper response looks this far ahead "
+                               "for a human closing on it, the human holding its observed action [s]")
+
+
 ADAPTIVE_RULES = ("complement", "match", "fixed")
 
 
@@ -362,6 +373,7 @@ class Protocol(_Strict):
     dynamics: Dynamics = Dynamics()
     reward: Reward = Reward()
     planner: Planner = Planner()
+    responsibility: Responsibility = Responsibility()
     conditions: Conditions = Conditions()
     estimator: Estimator = Estimator()
     schedule: Schedule = Schedule()

@@ -1,34 +1,83 @@
-"""Who caused a collision: the robot, the human, or both.
+"""Who caused a collision: the robot, the human, or both, by stated rules of responsibility.
 
-The rule (docs/task_model.md, "Who caused a collision"): the car whose own move closed the last gap
-that the other could not have escaped. At the first tick k where the footprints overlap, from the
-tick before (k - 1), when they did not:
+The rules (docs/task_model.md, "Who caused a collision"), in the spirit of responsibility-sensitive
+safety (RSS: Shalev-Shwartz, Shammah and Shashua, 2017), with the response time `rho` of the
+protocol (`responsibility.response_time_s`) and the task model's one acceleration `a`
+(`dynamics.accel_mps2`, braking and speeding up alike). Two cars are *in one band* when their
+footprints overlap laterally (`|dx| < W`); then one follows the other, and the *gap* is the bumper to
+bumper distance `|dy| - L`. The rear car's *distance is safe* when
 
-- If the cars were laterally apart at k - 1 (`|dx| >= W`), the gap closed sideways: to blame is each
-  car whose action of step k was a turn toward the other car (both turned toward each other: both).
-- Otherwise they were in one lateral band, one behind the other, and the gap closed along the road:
-  to blame is the rear car, whose speed closed it, unless the front car entered the band (turned
-  into it) at the band's last entry and the rear car could not have escaped from there: then the
-  front car cut in too close. The rear car "could have escaped" when, after a driver's reaction time
-  (`REACTION_S`, keeping its speed and lane meanwhile, as a participant who has not yet reacted),
-  holding one action (braking, or turning either way; a turn stops at the road's edge) keeps it apart
-  from the front car's actual positions up to tick k. A rear car that turned into the band behind the
-  front car is to blame itself (both cars entering at once: both).
+    gap >= d_keep(v_rear, v_front) = dv * rho + dv^2 / (2 a),   dv = max(v_rear - v_front, 0),
+
+the distance a rear car needs to stay behind a front car that keeps its speed when it keeps its own
+speed for the response time and then brakes at `a`.
+
+1. **Turns** (`turn`): a car must not turn into a car beside it. A contact that closes sideways
+   (the cars laterally apart the tick before) breaks this rule for each car whose last step was a
+   turn toward the other.
+2. **Cut-ins leave room** (`cut-in`): a car that enters the other's band ahead of it must leave the
+   rear car a safe distance.
+3. **The rear car keeps its distance** (`distance`): in a band, the rear car keeps a safe distance.
+   It breaks the rule at a tick its distance is unsafe while it speeds up, or while it neither brakes
+   nor is within the response time of the front car's last cut-in or braking (which it is given
+   `rho` to answer), and when it enters a band behind the front car at an unsafe distance.
+4. **No braking in the way** (`braking`): in a band, the front car does not brake (`decelerate`)
+   when after it the rear car's distance is unsafe.
+5. **Avoid a collision someone else causes when you can** (`evade`): a car whose distance was made
+   unsafe by the other, once the response time has passed, takes an action that avoids the contact
+   if one exists that breaks no rule toward the other. This rule does not shift the cause (the other
+   car broke a rule first); `avoidable` reports it, and the robot's safety layer keeps it
+   (server/planning/safety.py).
+
+The cause is found at the danger's onset, as RSS's blame time: the start of the last unbroken run of
+unsafe ticks before the contact (for a sideways contact, the contact itself). It is the car that
+first broke one of rules 1-4 from there on while the other had kept them; `both` when both first
+broke one at the same tick.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 from server.sim.model import Action, CarState, TaskModel
 
 Cause = Literal["robot", "human", "both"]
 CAUSES: tuple[str, ...] = ("robot", "human", "both")
+RULES: tuple[str, ...] = ("turn", "cut-in", "distance", "braking")
 _TURNS = ("left", "right")
-# [s] a driver's reaction time when judging whether the rear car could have escaped a cut-in (the
-# response time of responsibility-sensitive safety); a judgement of the rule, not of the task model
+# [s] the default response time (the protocol's responsibility.response_time_s)
 REACTION_S = 1.0
+_EPS = 1e-6  # [m] read-back rounding (SUMO) must not turn a just-safe distance unsafe
+
+
+@dataclass(frozen=True)
+class Breach:
+    """One rule broken by one car at one tick."""
+
+    tick: int
+    car: str  # "robot" or "human"
+    rule: str  # one of RULES
+
+
+@dataclass(frozen=True)
+class Judgement:
+    cause: Cause
+    breaches: tuple[Breach, ...]  # the first breaches at the danger's onset and after it, in time order
+    onset: int  # the tick the danger began (the blame time)
+    contact: int  # the first tick of contact
+
+
+def keep_distance(model: TaskModel, v_rear: float, v_front: float, response_time_s: float) -> float:
+    """d_keep [m]: the gap a rear car needs behind a front car that keeps its speed (module docstring)."""
+    dv = max(v_rear - v_front, 0.0)
+    return dv * response_time_s + dv * dv / (2.0 * model.accel)
+
+
+def distance_safe(model: TaskModel, rear: CarState, front: CarState, response_time_s: float) -> bool:
+    gap = abs(front.y - rear.y) - model.car_length
+    return gap >= keep_distance(model, rear.v, front.v, response_time_s) - _EPS
 
 
 def _turned_toward(me0: CarState, me1: CarState, action: str | None, other0: CarState) -> bool:
@@ -41,61 +90,114 @@ def _apart_laterally(model: TaskModel, h: CarState, r: CarState) -> bool:
     return abs(h.x - r.x) >= model.car_width
 
 
-def _could_escape(model: TaskModel, rear: CarState, front_path: Sequence[CarState]) -> bool:
-    """After the reaction time at its speed, some held action of the rear car keeps it apart from the
-    front car along `front_path`."""
-    react = round(REACTION_S / model.dt)
-    for action in (Action.DECELERATE, Action.LEFT, Action.RIGHT):
-        car, ok = rear, True
-        for k, front in enumerate(front_path):
-            a = Action.STAY if k < react else action
-            a = a if model.is_allowed(car, a) else Action.STAY
-            car = model.step(car, a)
-            if model.collide(car, front):
-                ok = False
-                break
-        if ok:
-            return True
-    return False
+def _cause(cars: set[str]) -> Cause:
+    return "both" if len(cars) == 2 else next(iter(cars))  # type: ignore[return-value]
 
 
-def _blame(robot: bool, human: bool) -> Cause:
-    if robot and human:
-        return "both"
-    return "robot" if robot else "human" if human else "both"
-
-
-def collision_cause(model: TaskModel, ticks: Sequence) -> Cause | None:
-    """The cause of the first collision among `ticks` (objects with `human`, `robot` CarStates and
-    `human_action`, `robot_action` labels, as server.sim.trial.Tick), or None without one."""
+def judge(model: TaskModel, ticks: Sequence, response_time_s: float = REACTION_S) -> Judgement | None:
+    """The rules applied to the ticks up to the first contact (objects with `human`, `robot` CarStates,
+    `human_action`, `robot_action` labels and `collision`, as server.sim.trial.Tick); None without one."""
     k = next((i for i, t in enumerate(ticks) if t.collision and t.human is not None and t.robot is not None), None)
     if k is None:
         return None
-    if k == 0:
-        return "both"  # they started overlapping: nobody moved
+    if k == 0 or ticks[k - 1].human is None or ticks[k - 1].robot is None:
+        return Judgement("both", (), k, k)  # they started overlapping: nobody moved
     s0, s1 = ticks[k - 1], ticks[k]
-    h0, r0 = s0.human, s0.robot
-    if h0 is None or r0 is None:
-        return "both"
-    if _apart_laterally(model, h0, r0):
-        return _blame(_turned_toward(r0, s1.robot, s1.robot_action, h0),
-                      _turned_toward(h0, s1.human, s1.human_action, r0))
-    robot_rear = r0.y < h0.y
-    # The band's last entry: the last tick j <= k - 1 in the band whose tick before was apart.
+    if _apart_laterally(model, s0.human, s0.robot):  # rule 1: the contact closed sideways
+        who = {car for car in ("robot", "human")
+               if _turned_toward(getattr(s0, car), getattr(s1, car), getattr(s1, f"{car}_action"),
+                                 getattr(s0, "human" if car == "robot" else "robot"))}
+        breaches = tuple(Breach(k, car, "turn") for car in sorted(who))
+        return Judgement(_cause(who) if who else "both", breaches, k, k)
+
+    rear, front = ("robot", "human") if s0.robot.y < s0.human.y else ("human", "robot")
+    # the band's entry: the first tick j of the run of in-band ticks that ends at the contact
     j = k - 1
     while j > 0 and not _apart_laterally(model, ticks[j - 1].human, ticks[j - 1].robot):
         j -= 1
+
+    def unsafe(i: int) -> bool:
+        t = ticks[i]
+        return not distance_safe(model, getattr(t, rear), getattr(t, front), response_time_s)
+
+    onset = k  # the danger's onset: the start of the last unbroken run of unsafe ticks (from j on)
+    while onset > j and unsafe(onset - 1):
+        onset -= 1
+    grace = round(response_time_s / model.dt)
+    front_event = -10 ** 9  # the last tick of the front car's cut-in or braking
     if j == 0:
-        return "robot" if robot_rear else "human"
-    e0, e1 = ticks[j - 1], ticks[j]
-    robot_entered = _turned_toward(e0.robot, e1.robot, e1.robot_action, e0.human)
-    human_entered = _turned_toward(e0.human, e1.human, e1.human_action, e0.robot)
-    rear_entered, front_entered = (robot_entered, human_entered) if robot_rear else (human_entered, robot_entered)
-    if rear_entered:
-        return _blame(robot_rear or front_entered, not robot_rear or front_entered)
-    if front_entered:
-        rear = e1.robot if robot_rear else e1.human
-        front_path = [t.human if robot_rear else t.robot for t in ticks[j + 1:k + 1]]
-        if not _could_escape(model, rear, front_path):
-            return "human" if robot_rear else "robot"
-    return "robot" if robot_rear else "human"
+        front_event = 0  # the start state is given to both: the rear car answers it like a cut-in
+    breaches: list[Breach] = []
+    for i in range(j, k + 1):
+        t = ticks[i]
+        action_f, action_r = getattr(t, f"{front}_action"), getattr(t, f"{rear}_action")
+        bad = unsafe(i)
+        if i == j and j > 0:  # the entry
+            e0 = ticks[j - 1]
+            front_in = _turned_toward(getattr(e0, front), getattr(t, front), action_f, getattr(e0, rear))
+            rear_in = _turned_toward(getattr(e0, rear), getattr(t, rear), action_r, getattr(e0, front))
+            if front_in:
+                front_event = i
+                if bad and i >= onset:
+                    breaches.append(Breach(i, front, "cut-in"))
+            if rear_in and bad and i >= onset:
+                breaches.append(Breach(i, rear, "distance"))
+            continue
+        if action_f == Action.DECELERATE.label:
+            front_event = i
+            if bad and i >= onset:
+                breaches.append(Breach(i, front, "braking"))
+        if bad and i >= onset and (action_r == Action.ACCELERATE.label
+                                   or (action_r != Action.DECELERATE.label and i - front_event >= grace)):
+            breaches.append(Breach(i, rear, "distance"))
+    if not breaches:  # the rear car braked all along and still touched: its speed closed the gap
+        return Judgement(_cause({rear}), (), onset, k)
+    first = breaches[0].tick
+    return Judgement(_cause({b.car for b in breaches if b.tick == first}), tuple(breaches), onset, k)
+
+
+def collision_cause(model: TaskModel, ticks: Sequence, response_time_s: float = REACTION_S) -> Cause | None:
+    """The cause of the first collision among `ticks` (see `judge`), or None without one."""
+    j = judge(model, ticks, response_time_s)
+    return None if j is None else j.cause
+
+
+def avoidable(model: TaskModel, ticks: Sequence, car: str, response_time_s: float = REACTION_S,
+              reaction_s: float = 0.0) -> bool:
+    """Rule 5 after the fact: whether `car`, from some tick after the danger's onset plus `reaction_s`
+    (0 for the robot, which replans every step; a person's response time for a person), could have
+    held one action (speeding up, braking, or a turn away from the other car; a turn
+    stops at the road's edge) that keeps it apart from the other car's actual positions up to the
+    contact without breaking a rule toward it (a turn toward the other, or braking in its way)."""
+    jd = judge(model, ticks, response_time_s)
+    if jd is None:
+        return False
+    other = "human" if car == "robot" else "robot"
+    start = min(jd.onset + round(reaction_s / model.dt), jd.contact - 1)
+    start = max(start, 0)
+    path = [getattr(t, other) for t in ticks[start + 1:jd.contact + 1]]
+    for i in range(start, jd.contact):
+        me0, other0 = getattr(ticks[i], car), getattr(ticks[i], other)
+        if me0 is None or other0 is None:
+            continue
+        for action in Action:
+            if action == Action.STAY:
+                continue
+            me, ok = me0, True
+            for o in path[i - start:]:
+                a = action if model.is_allowed(me, action) else Action.STAY
+                nxt = model.step(me, a)
+                if a in (Action.LEFT, Action.RIGHT) and (nxt.x - me.x) * (o.x - me.x) > 0:
+                    ok = False  # a turn toward the other car
+                    break
+                behind = o.y < me.y and abs(o.x - me.x) < model.car_width
+                if a == Action.DECELERATE and behind and not distance_safe(model, o, nxt, response_time_s):
+                    ok = False  # braking in its way
+                    break
+                me = nxt
+                if model.collide(me, o):
+                    ok = False
+                    break
+            if ok:
+                return True
+    return False

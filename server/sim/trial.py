@@ -220,4 +220,6 @@ class Trial:
         return TrialResult(outcome=self._outcome, collision=collided,
                            duration_s=self.t, human=agent(HUMAN), robot=agent(ROBOT),
                            ticks=len(self.ticks),
-                           collision_cause=collision_cause(self.model, self.ticks) if collided else None)
+                           collision_cause=collision_cause(self.model, self.ticks,
+                                                           self.protocol.responsibility.response_time_s)
+                           if collided else None)

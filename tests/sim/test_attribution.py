@@ -1,4 +1,5 @@
-"""Who caused a collision (server/sim/attribution.py), on hand-made drives of the task model."""
+"""Who caused a collision (server/sim/attribution.py), on hand-made drives of the task model: the rules
+of responsibility (docs/task_model.md, "Who caused a collision")."""
 
 from __future__ import annotations
 
@@ -91,7 +92,7 @@ def test_a_rear_car_that_turned_in_behind_is_to_blame(model):
     assert collision_cause(model, ticks) == "human"
 
 
-def test_a_close_cut_in_before_a_participant_who_holds_still_is_the_robots(model, monkeypatch):
+def test_a_close_cut_in_before_a_participant_who_holds_still_is_the_robots(model):
     # The robot turns in 1.5 m ahead of the human's bumper at 1 m/s less. Braking at once would have
     # saved the human, but no driver reacts at once: within the reaction time the gap is gone.
     from server.sim.attribution import REACTION_S
@@ -104,5 +105,149 @@ def test_a_close_cut_in_before_a_participant_who_holds_still_is_the_robots(model
     assert hit_after < REACTION_S + 1.0  # contact came within about a reaction time of the cut-in
     assert collision_cause(model, ticks) == "robot"
     # a driver who reacted at once would have escaped by braking; the reaction time makes it the robot's
-    monkeypatch.setattr("server.sim.attribution.REACTION_S", 0.0)
+    assert collision_cause(model, ticks, response_time_s=0.0) == "human"
+
+
+# --- the rules of responsibility: the cases the first rule (the last entry decides) got wrong ------
+
+def keep_gap(model, v_rear, v_front, rho=1.0):
+    from server.sim.attribution import keep_distance
+    return keep_distance(model, v_rear, v_front, rho)
+
+
+def test_keep_distance_is_the_response_time_then_braking():
+    from server.sim.attribution import keep_distance
+    from server.sim.model import TaskModel
+    from study_protocol import load_protocol
+
+    m = TaskModel.from_protocol(load_protocol())
+    assert keep_distance(m, 15.0, 15.0, 1.0) == 0.0  # a front car at its speed never comes nearer
+    assert keep_distance(m, 12.0, 15.0, 1.0) == 0.0
+    # 5 m/s faster: 1 s at the closing speed, then dv^2 / (2 a) while braking at a = 2 m/s^2
+    assert keep_distance(m, 20.0, 15.0, 1.0) == pytest.approx(5.0 + 25.0 / 4.0)
+    assert keep_distance(m, 20.0, 15.0, 0.0) == pytest.approx(25.0 / 4.0)
+
+
+def test_simultaneous_entry_then_the_rear_human_speeds_into_the_robot_is_the_humans(model):
+    # Both turn into the middle at once, the robot well ahead: the band's entry leaves room (equal
+    # speeds). Then the human accelerates into the robot's rear: its own speed closes the gap.
+    from server.sim.attribution import judge
+
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(12.0, model.lane_centre(1), 15.0)
+    turns = 4  # 2.4 m each: both reach the middle, where they are in one band
+    ticks = drive(model, human, robot, [Action.LEFT] * turns + [Action.ACCELERATE],
+                  [Action.RIGHT] * turns + [Action.STAY])
+    assert ticks[-1].collision
+    entry = next(i for i, t in enumerate(ticks) if abs(t.human.x - t.robot.x) < model.car_width)
+    assert ticks[entry].human_action == "left" and ticks[entry].robot_action == "right"  # entered together
+    jd = judge(model, ticks)
+    assert jd.cause == "human"
+    assert {b.car for b in jd.breaches} == {"human"} and jd.breaches[0].rule == "distance"
+
+
+def test_simultaneous_entry_too_close_is_both(model):
+    # Both turn into the middle at once with the human faster right behind: each entered the band at
+    # a distance the rear car cannot keep.
+    human = CarState(0.0, model.lane_centre(0), 20.0)
+    robot = CarState(model.car_length + 2.0, model.lane_centre(1), 12.0)
+    ticks = drive(model, human, robot, [Action.LEFT] * 4 + [Action.STAY], [Action.RIGHT] * 4 + [Action.STAY])
+    assert ticks[-1].collision
+    assert collision_cause(model, ticks) == "both"
+
+
+def test_a_human_that_gets_behind_the_robot_in_its_lane_and_rams_it_is_to_blame(model):
+    # The human turns into the robot's lane well behind it (room: equal speeds), then accelerates.
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(15.0, model.lane_centre(1), 15.0)
+    ticks = drive(model, human, robot, [Action.LEFT] * 7 + [Action.ACCELERATE], [Action.STAY])
+    assert ticks[-1].collision
     assert collision_cause(model, ticks) == "human"
+
+
+def test_a_robot_that_cuts_in_and_then_slows_before_a_participant_who_holds_still_is_to_blame(model):
+    # The robot, faster, cuts in 6 m ahead (front to front) of a participant holding no key, then
+    # slows from 17 m/s over several seconds: braking in the way of a car that kept its speed.
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(6.0, model.lane_centre(1), 17.0)
+    slow = ([Action.DECELERATE] + [Action.STAY] * 3) * 30
+    ticks = drive(model, human, robot, [Action.STAY], [Action.RIGHT] * 7 + slow, max_steps=400)
+    assert ticks[-1].collision
+    assert all(t.human_action == "stay" for t in ticks[1:])
+    from server.sim.attribution import judge
+
+    jd = judge(model, ticks)
+    assert jd.cause == "robot"
+    assert jd.breaches[0].car == "robot" and jd.breaches[0].rule == "braking"
+
+
+def test_a_participant_who_holds_still_behind_a_slower_robot_that_left_room_is_to_blame(model):
+    # The robot cuts in 30 m ahead at 4 m/s less and keeps its speed: the rear car had time to brake.
+    human = CarState(0.0, model.lane_centre(0), 16.0)
+    robot = CarState(35.0, model.lane_centre(1), 12.0)
+    ticks = drive(model, human, robot, [Action.STAY], [Action.RIGHT] * 7 + [Action.STAY], max_steps=400)
+    assert ticks[-1].collision
+    entry = next(i for i, t in enumerate(ticks) if abs(t.human.x - t.robot.x) < model.car_width)
+    gap = ticks[entry].robot.y - ticks[entry].human.y - model.car_length
+    assert gap > keep_gap(model, ticks[entry].human.v, ticks[entry].robot.v)  # the cut-in left room
+    assert collision_cause(model, ticks) == "human"
+
+
+def test_a_rear_car_that_brakes_after_a_close_cut_in_is_not_to_blame(model):
+    # The robot cuts in close ahead and slower; the human answers within the response time by braking
+    # and still touches: the cut-in left no room.
+    human = CarState(0.0, model.lane_centre(0), 18.0)
+    robot = CarState(model.car_length + 3.0, model.lane_centre(1), 12.0)
+    ticks = drive(model, human, robot, [Action.STAY] * 2 + [Action.DECELERATE], [Action.RIGHT] * 7 + [Action.STAY])
+    assert ticks[-1].collision
+    assert collision_cause(model, ticks) == "robot"
+
+
+def test_a_human_who_brakes_in_front_of_the_following_robot_is_to_blame(model):
+    # Same lane, the robot following at equal speed 3 m behind: the human brakes hard and keeps braking.
+    human = CarState(model.car_length + 3.0, model.lane_centre(0), 15.0)
+    robot = CarState(0.0, model.lane_centre(0), 15.0)
+    ticks = drive(model, human, robot, [Action.DECELERATE], [Action.DECELERATE] * 3 + [Action.STAY])
+    assert ticks[-1].collision
+    assert collision_cause(model, ticks) == "human"
+
+
+def test_a_side_swipe_is_the_turning_cars_even_at_speed(model):
+    # Side by side, the human slightly ahead and faster, turns into the robot: the turner's.
+    human = CarState(2.0, model.lane_centre(0), 17.0)
+    robot = CarState(0.0, model.lane_centre(1), 15.0)
+    ticks = drive(model, human, robot, [Action.LEFT], [Action.ACCELERATE])
+    assert ticks[-1].collision
+    assert abs(ticks[-2].human.x - ticks[-2].robot.x) >= model.car_width  # it closed sideways
+    assert collision_cause(model, ticks) == "human"
+
+
+def test_the_danger_onset_is_the_last_run_of_unsafe_ticks(model):
+    # An early unsafe moment the robot caused (braking in the way) is over: the human later closes in
+    # on its own, accelerating: the earlier breach does not count.
+    from server.sim.attribution import judge
+
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(model.car_length + 1.0, model.lane_centre(0), 15.0)
+    robot_actions = [Action.DECELERATE] + [Action.ACCELERATE] * 10 + [Action.STAY]
+    human_actions = [Action.STAY] * 25 + [Action.ACCELERATE]
+    ticks = drive(model, human, robot, human_actions, robot_actions, max_steps=400)
+    assert ticks[-1].collision
+    jd = judge(model, ticks)
+    assert jd.onset > 11
+    assert jd.cause == "human"
+
+
+def test_avoidable_says_whether_the_robot_could_have_escaped_a_ram(model):
+    from server.sim.attribution import avoidable
+
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(15.0, model.lane_centre(1), 15.0)
+    # the robot keeps its speed while the human rams it: it had room to speed away
+    ticks = drive(model, human, robot, [Action.LEFT] * 7 + [Action.ACCELERATE], [Action.STAY])
+    assert ticks[-1].collision and avoidable(model, ticks, "robot")
+    # at the top speed, in its lane's edge with the human right behind and faster: no escape
+    human = CarState(0.0, model.x_min, model.v_max)
+    robot = CarState(model.car_length + 0.5, model.x_min, model.v_max - 2.0)
+    ticks = drive(model, human, robot, [Action.STAY], [Action.STAY])
+    assert ticks[-1].collision and not avoidable(model, ticks, "robot")
