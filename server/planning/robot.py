@@ -40,6 +40,8 @@ class PlannerRobot(Controller):
         self.estimator = SelfishnessEstimator(protocol, self.params.model)
         self.adaptive = adaptive  # None: the robot keeps `alpha`; else the rule sets it from the estimate
         self.safety = safety_mode or protocol.planner.safety
+        self.response_time_s = protocol.responsibility.response_time_s
+        self.lookahead_s = protocol.responsibility.lookahead_s
         if self.safety not in safety.SAFETY_MODES:
             raise ValueError(f"unknown safety mode {self.safety!r}; expected one of {', '.join(safety.SAFETY_MODES)}")
         self.mode = mode or self.params.mode
@@ -55,6 +57,7 @@ class PlannerRobot(Controller):
         self.estimator.reset()
         self.alpha = self.start_alpha
         self._last: Observation | None = None
+        self._human_before = None  # the human car one step ago (the proper response reads its action)
 
     def _estimate(self, obs: Observation) -> dict:
         """Feed the human's last step to the estimate (while both cars are on the road), set an adaptive
@@ -62,6 +65,7 @@ class PlannerRobot(Controller):
         start = time.perf_counter()
         updated = False
         last, self._last = self._last, obs
+        self._human_before = None if last is None else last.other
         if last is not None and last.other is not None and obs.other is not None:
             m = self.params.model
             updated = self.estimator.observe(_on_road(m, last.other, "human"), _on_road(m, obs.other, "human"),
@@ -121,31 +125,61 @@ class PlannerRobot(Controller):
         """The safety layer's choice (server/planning/safety.py): the action, the plan it follows and
         the layer's record for the tick."""
         model = self.params.model
-        chk = safety.check(self.safety, model, obs.other, obs.me)
+        chk = safety.check(self.safety, model, obs.other, obs.me, self.response_time_s)
+        record = {"safety_rejected": "+".join(a.label for a in chk.rejected), "safety_override": False,
+                  "safety_fallback": False, "safety_response": None}
+        chosen, shown = self._safe_choice(obs, result, kwargs, chk, record)
+        return self._respond(obs, result, kwargs, chk, record, chosen, shown)
+
+    def _replan(self, obs: Observation, result: PlanResult, kwargs: dict, mask: np.ndarray) -> PlanResult:
+        """The best plan whose first robot action is in `mask` (the exact value of the restricted problem)."""
+        if self.mode == "paper":  # the anytime search shares one budget per tick between the calls
+            kwargs = {**kwargs, "budget_s": max(kwargs["budget_s"] - result.elapsed_ms / 1e3, _MIN_REPLAN_S)}
+        return plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng,
+                    first_mask=mask, **kwargs)
+
+    def _safe_choice(self, obs: Observation, result: PlanResult, kwargs: dict, chk, record: dict) -> tuple:
+        model = self.params.model
         optimal = result.optimal_robot_actions
         safe_optimal = tuple(a for a in optimal if chk.safe[a])
-        record = {"safety_rejected": "+".join(a.label for a in chk.rejected), "safety_override": False,
-                  "safety_fallback": False}
         if chk.safe[result.robot_action]:
-            return result.robot_action, result, record
+            return result.robot_action, result
         if safe_optimal:  # another optimal first action is safe: the tie broken among the safe ones
-            chosen = _choose(safe_optimal, self.params.tie_breaking, self._rng)
-            return chosen, result, record
+            return _choose(safe_optimal, self.params.tie_breaking, self._rng), result
         record["safety_override"] = True
         if chk.safe.any():  # the best safe first action, by the exact value of the restricted problem
-            if self.mode == "paper":  # the anytime search shares one budget per tick between both calls
-                kwargs = {**kwargs, "budget_s": max(kwargs["budget_s"] - result.elapsed_ms / 1e3, _MIN_REPLAN_S)}
-            best = plan(self.params, obs.other, obs.me, obs.other_goal, obs.my_goal, self.alpha, rng=self._rng,
-                        first_mask=chk.safe, **kwargs)
-            return best.robot_action, best, record
+            best = self._replan(obs, result, kwargs, chk.safe)
+            return best.robot_action, best
         record["safety_fallback"] = True  # nothing is safe: keep the cars apart longest
         steps = 2 * model.sim_steps_per_planner_step
         apart = safety.apart_steps(model, obs.other, obs.me, steps)
         apart = np.where(chk.allowed, apart, -1)
         longest = {Action(a) for a in np.nonzero(apart == apart.max())[0]}
         chosen = next(a for a in (result.robot_action, *optimal, *Action) if a in longest)
-        return chosen, result, record
+        return chosen, result
+
+    def _respond(self, obs: Observation, result: PlanResult, kwargs: dict, chk, record: dict, chosen: Action,
+                 shown: PlanResult) -> tuple:
+        """The proper response (server/planning/safety.py, `proper_response`): a human closing on the
+        robot that the chosen action does not escape, when a safe action does (or keeps apart longer),
+        takes the best of those by plan value, though the joint plan's value drops."""
+        resp = safety.proper_response(self.params.model, self._human_before, obs.other, obs.me, chosen, chk.safe,
+                                      self.lookahead_s)
+        if resp is None:
+            return chosen, shown, record
+        options = resp.avoiding if resp.avoiding.any() else resp.best_apart
+        if not options.any() or options[chosen]:
+            return chosen, shown, record
+        optimal = tuple(a for a in result.optimal_robot_actions if options[a])
+        if optimal:
+            chosen, shown = _choose(optimal, self.params.tie_breaking, self._rng), result
+        else:
+            shown = self._replan(obs, result, kwargs, options)
+            chosen = shown.robot_action
+        record["safety_override"] = True
+        record["safety_response"] = safety.RESPONSE_LABELS[chosen]
+        return chosen, shown, record
 
 
 _MIN_REPLAN_S = 0.005  # [s] least budget of paper mode's re-plan over the safe first actions
-_NO_LAYER = {"safety_rejected": None, "safety_override": None, "safety_fallback": None}
+_NO_LAYER = {"safety_rejected": None, "safety_override": None, "safety_fallback": None, "safety_response": None}

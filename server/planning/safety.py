@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.sim.attribution import REACTION_S
 from server.sim.model import N_ACTIONS, Action, CarState, TaskModel
 
 SAFETY_MODES: tuple[str, ...] = ("none", "one-step", "viable")
@@ -129,7 +130,8 @@ def coast_safe(model: TaskModel, front_y, front_v, rear_y, rear_v) -> np.ndarray
     return ok
 
 
-def viable_safe(model: TaskModel, human: CarState, robot: CarState) -> SafetyCheck:
+def viable_safe(model: TaskModel, human: CarState, robot: CarState, response_time_s: float = REACTION_S
+                ) -> SafetyCheck:
     """Robot actions that keep it blameless this step and leave it in its safe set (module docstring)."""
     ha, ra = _allowed(model, human), _allowed(model, robot)
     acts = np.arange(N_ACTIONS)
@@ -166,16 +168,34 @@ def viable_safe(model: TaskModel, human: CarState, robot: CarState) -> SafetyChe
     lead = in_band & ~entered_by_human_only & ~robot_behind & ha[None, :] & ra[:, None]
     if lead.any():  # and a human who keeps its speed must never reach the robot (no braking in its way)
         unsafe_state[lead] |= ~coast_safe(model, ry1[lead], rv1[lead], hy1[lead], hv1[lead])
-    bad = (blamed | unsafe_state) & ha[None, :]
+    # The rules of responsibility (server/sim/attribution.py) toward the human, at the next state: the
+    # robot behind keeps its distance unless it brakes; the robot ahead does not brake in the way; a
+    # robot that enters the band leaves the rear car room.
+    gap1 = np.abs(hy1 - ry1) - model.car_length
+    braking = np.broadcast_to(acts[:, None] == Action.DECELERATE, shape)
+    robot_rear_short = gap1 < _keep(model, rv1 - hv1, response_time_s) + MARGIN_M
+    human_rear_short = gap1 < _keep(model, hv1 - rv1, response_time_s) + MARGIN_M
+    same_band = dx1 < W  # touching included: braking into a human about to hit the robot is braking in its way
+    breaks_rule = (in_band & ((robot_behind & robot_rear_short & ~braking) | (~robot_behind & human_rear_short
+                                                                            & entered_by_robot))) \
+        | (same_band & ~robot_behind & human_rear_short & braking)
+    bad = (blamed | unsafe_state | breaks_rule) & ha[None, :]
     safe = ra & ~bad.any(axis=1)
     return SafetyCheck("viable", safe, ra)
 
 
-def check(mode: str, model: TaskModel, human: CarState, robot: CarState) -> SafetyCheck:
+def _keep(model: TaskModel, dv: np.ndarray, response_time_s: float) -> np.ndarray:
+    """d_keep of server/sim/attribution.py on arrays of closing speeds (rear minus front)."""
+    dv = np.maximum(dv, 0.0)
+    return dv * response_time_s + dv * dv / (2.0 * model.accel)
+
+
+def check(mode: str, model: TaskModel, human: CarState, robot: CarState, response_time_s: float = REACTION_S
+          ) -> SafetyCheck:
     if mode == "one-step":
         return one_step_safe(model, human, robot)
     if mode == "viable":
-        return viable_safe(model, human, robot)
+        return viable_safe(model, human, robot, response_time_s)
     raise ValueError(f"unknown safety mode {mode!r}; expected one of {', '.join(SAFETY_MODES)}")
 
 
@@ -201,3 +221,73 @@ def apart_steps(model: TaskModel, human: CarState, robot: CarState, steps: int) 
         first = np.where(hit & (first > steps), k, first)
     first = np.where(ha[None, :], first, steps + 1)
     return first.min(axis=1)
+
+
+# --- the proper response: a human closing on the robot ------------------------------------------
+
+RESPONSE_LABELS = {Action.ACCELERATE: "speed-away", Action.DECELERATE: "brake", Action.LEFT: "steer-away",
+                   Action.RIGHT: "steer-away", Action.STAY: "hold"}
+
+
+def observed_action(model: TaskModel, before: CarState, now: CarState) -> Action:
+    """The human's action as the robot sees it: the allowed action whose one step from `before` comes
+    nearest `now` (the robot sees motion, not keys)."""
+    best, err = Action.STAY, float("inf")
+    for a in model.allowed(before):
+        nxt = model.step(before, a)
+        e = abs(nxt.y - now.y) + abs(nxt.x - now.x) + abs(nxt.v - now.v)
+        if e < err - 1e-12:
+            best, err = a, e
+    return best
+
+
+def contact_steps(model: TaskModel, human: CarState, human_action: Action, robot: CarState, steps: int
+                  ) -> np.ndarray:
+    """Per robot action held (turns stop at the road's edge), the first simulation step at which the
+    footprints touch while the human holds `human_action` (`steps + 1`: they stay apart)."""
+    acts = np.arange(N_ACTIONS)
+    hy, hx, hv = (np.full(N_ACTIONS, c, dtype=float) for c in human)
+    ry, rx, rv = (np.full(N_ACTIONS, c, dtype=float) for c in robot)
+    h_act = np.full(N_ACTIONS, int(human_action))
+    first = np.full(N_ACTIONS, steps + 1)
+    for k in range(1, steps + 1):
+        h_now = np.where(_allowed_here(model, hx, h_act), h_act, Action.STAY)
+        r_now = np.where(_allowed_here(model, rx, acts), acts, Action.STAY)
+        hy, hx, hv = model.step_arrays(hy, hx, hv, h_now)
+        ry, rx, rv = model.step_arrays(ry, rx, rv, r_now)
+        hit = (np.abs(hy - ry) < model.car_length + MARGIN_M) & (np.abs(hx - rx) < model.car_width + MARGIN_M)
+        first = np.where(hit & (first > steps), k, first)
+    return first
+
+
+@dataclass(frozen=True)
+class Response:
+    """The proper response to a human closing on the robot (`proper_response`)."""
+
+    threat: Action  # the human's observed action, held, that reaches the robot
+    avoiding: np.ndarray  # (N_ACTIONS,) bool: safe robot actions that keep apart over the look-ahead
+    best_apart: np.ndarray  # (N_ACTIONS,) bool: safe robot actions that stay apart longest (none avoids)
+
+
+def proper_response(model: TaskModel, human_before: CarState | None, human: CarState, robot: CarState,
+                    chosen: Action, safe: np.ndarray, lookahead_s: float) -> Response | None:
+    """None when the robot's chosen action keeps it apart, over `lookahead_s`, from the human holding the
+    action the robot saw it take (and from a human who keeps its speed); else the safe actions that do
+    (`avoiding`), or, when none does, those that stay apart longest against it."""
+    steps = max(1, round(lookahead_s / model.dt))
+    seen = Action.STAY if human_before is None else observed_action(model, human_before, human)
+    threats = [seen] if seen == Action.STAY else [seen, Action.STAY]
+    per = [contact_steps(model, human, a, robot, steps) for a in threats]
+    if all(p[chosen] > steps for p in per):
+        return None
+    threat = next(a for a, p in zip(threats, per, strict=True) if p[chosen] <= steps)
+    apart_all = np.logical_and.reduce([p > steps for p in per]) & safe
+    apart_seen = (per[0] > steps) & safe
+    avoiding = apart_all if apart_all.any() else apart_seen
+    best_apart = np.zeros(N_ACTIONS, dtype=bool)
+    if not avoiding.any() and safe.any():
+        worst = np.minimum.reduce(per)
+        longest = np.where(safe, worst, -1)
+        if longest.max() > worst[chosen]:
+            best_apart = longest == longest.max()
+    return Response(threat, avoiding, best_apart)

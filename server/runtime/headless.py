@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import copy
+
+from server.sim.attribution import REACTION_S, distance_safe, judge
 from server.sim.control import Controller
-from server.sim.trial import Tick, Trial, TrialResult
+from server.sim.model import Action, TaskModel
+from server.sim.trial import Observation, Tick, Trial, TrialResult
 from server.sim.world import HUMAN, ROBOT, World
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
@@ -29,6 +33,70 @@ def run_trial(protocol: Protocol, spec: TrialSpec, world: World, human: Controll
             ar, info = decision.action, decision.info
         trial.step(ah, ar, planner=info)
     return trial.result(), trial.ticks
+
+
+def run_trial_with_snapshots(protocol: Protocol, spec: TrialSpec, world: World, human: Controller,
+                             robot: Controller) -> tuple[TrialResult, list[Tick], dict[int, Controller]]:
+    """`run_trial`, keeping a copy of the human controller as it was before it acted at every tick (for
+    `robot_could_avoid`, which replays the human's reactions to another robot action)."""
+    trial = Trial(protocol, spec, world)
+    human.reset(spec.seed)
+    robot.reset(spec.seed + ROBOT_SEED_OFFSET)
+    trial.start()
+    snaps: dict[int, Controller] = {}
+    while not trial.done:
+        ah = None
+        if trial.on_road(HUMAN):
+            snaps[len(trial.ticks) - 1] = copy.deepcopy(human)
+            ah = human.act(trial.observation(HUMAN)).action
+        info = ar = None
+        if trial.on_road(ROBOT):
+            decision = robot.act(trial.observation(ROBOT))
+            ar, info = decision.action, decision.info
+        trial.step(ah, ar, planner=info)
+    return trial.result(), trial.ticks, snaps
+
+
+def robot_could_avoid(model: TaskModel, spec: TrialSpec, ticks: list[Tick], snaps: dict[int, Controller],
+                      response_time_s: float = REACTION_S) -> bool:
+    """Whether the robot could have avoided a collision without breaking a rule toward the human: from
+    some tick between the danger's onset and the contact (server/sim/attribution.py, `judge`), holding
+    one action (turns stop at the road's edge) that never turns toward the human nor brakes in its
+    way, against the human as it would have reacted (its controller's copy from that tick, on the task
+    model's dynamics), the cars stay apart through the contact's tick plus the response time, or until
+    a car leaves the road. False without a collision."""
+    jd = judge(model, ticks, response_time_s)
+    if jd is None:
+        return False
+    end = jd.contact + round(response_time_s / model.dt)
+    for i in range(jd.onset, jd.contact):
+        if i not in snaps or ticks[i].human is None or ticks[i].robot is None:
+            continue
+        for action in Action:
+            human, h, r, ok = copy.deepcopy(snaps[i]), ticks[i].human, ticks[i].robot, True
+            for k in range(i, end):
+                obs = Observation(t=round(k * model.dt, 9), me=h, other=r, my_goal=spec.human_goal,
+                                  other_goal=spec.robot_goal, road_length_m=spec.road_length_m)
+                ah = human.act(obs).action
+                ah = ah if model.is_allowed(h, ah) else Action.STAY
+                ar = action if model.is_allowed(r, action) else Action.STAY
+                r1, h1 = model.step(r, ar), model.step(h, ah)
+                if ar in (Action.LEFT, Action.RIGHT) and (r1.x - r.x) * (h.x - r.x) > 0:
+                    ok = False  # a turn toward the human
+                    break
+                in_band_behind = h.y < r.y and abs(h.x - r.x) < model.car_width
+                if ar == Action.DECELERATE and in_band_behind and not distance_safe(model, h1, r1, response_time_s):
+                    ok = False  # braking in its way
+                    break
+                if model.collide(h1, r1):
+                    ok = False
+                    break
+                h, r = h1, r1
+                if h.y >= spec.road_length_m or r.y >= spec.road_length_m:
+                    break
+            if ok:
+                return True
+    return False
 
 
 def store_trial(db_url: str, protocol: Protocol, spec: TrialSpec, *, world: str, result: TrialResult,

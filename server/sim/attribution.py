@@ -108,52 +108,95 @@ def judge(model: TaskModel, ticks: Sequence, response_time_s: float = REACTION_S
                if _turned_toward(getattr(s0, car), getattr(s1, car), getattr(s1, f"{car}_action"),
                                  getattr(s0, "human" if car == "robot" else "robot"))}
         breaches = tuple(Breach(k, car, "turn") for car in sorted(who))
-        return Judgement(_cause(who) if who else "both", breaches, k, k)
+        # the danger's onset of a sideways contact: the start of the last run of ticks at which a turn
+        # held for the response time could close the lateral gap while the cars overlap (or will,
+        # within the response time) along the road
+        onset = k
+        while onset > 0 and _side_danger(model, ticks[onset - 1], response_time_s):
+            onset -= 1
+        return Judgement(_cause(who) if who else "both", breaches, onset, k)
 
     rear, front = ("robot", "human") if s0.robot.y < s0.human.y else ("human", "robot")
     # the band's entry: the first tick j of the run of in-band ticks that ends at the contact
     j = k - 1
     while j > 0 and not _apart_laterally(model, ticks[j - 1].human, ticks[j - 1].robot):
         j -= 1
-
-    def unsafe(i: int) -> bool:
-        t = ticks[i]
-        return not distance_safe(model, getattr(t, rear), getattr(t, front), response_time_s)
-
     onset = k  # the danger's onset: the start of the last unbroken run of unsafe ticks (from j on)
-    while onset > j and unsafe(onset - 1):
+    while onset > j and not _safe_at(model, ticks[onset - 1], rear, front, response_time_s):
         onset -= 1
-    grace = round(response_time_s / model.dt)
-    front_event = -10 ** 9  # the last tick of the front car's cut-in or braking
-    if j == 0:
-        front_event = 0  # the start state is given to both: the rear car answers it like a cut-in
-    breaches: list[Breach] = []
-    for i in range(j, k + 1):
-        t = ticks[i]
-        action_f, action_r = getattr(t, f"{front}_action"), getattr(t, f"{rear}_action")
-        bad = unsafe(i)
-        if i == j and j > 0:  # the entry
-            e0 = ticks[j - 1]
-            front_in = _turned_toward(getattr(e0, front), getattr(t, front), action_f, getattr(e0, rear))
-            rear_in = _turned_toward(getattr(e0, rear), getattr(t, rear), action_r, getattr(e0, front))
-            if front_in:
-                front_event = i
-                if bad and i >= onset:
-                    breaches.append(Breach(i, front, "cut-in"))
-            if rear_in and bad and i >= onset:
-                breaches.append(Breach(i, rear, "distance"))
-            continue
-        if action_f == Action.DECELERATE.label:
-            front_event = i
-            if bad and i >= onset:
-                breaches.append(Breach(i, front, "braking"))
-        if bad and i >= onset and (action_r == Action.ACCELERATE.label
-                                   or (action_r != Action.DECELERATE.label and i - front_event >= grace)):
-            breaches.append(Breach(i, rear, "distance"))
+    breaches = [b for b in _band_breaches(model, ticks, j, k, rear, front, response_time_s) if b.tick >= onset]
     if not breaches:  # the rear car braked all along and still touched: its speed closed the gap
         return Judgement(_cause({rear}), (), onset, k)
     first = breaches[0].tick
     return Judgement(_cause({b.car for b in breaches if b.tick == first}), tuple(breaches), onset, k)
+
+
+def _side_danger(model: TaskModel, t, response_time_s: float) -> bool:
+    if t.human is None or t.robot is None:
+        return False
+    lateral = abs(t.human.x - t.robot.x) - model.car_width < model.v_lat * response_time_s
+    along = abs(t.human.y - t.robot.y) - model.car_length < abs(t.human.v - t.robot.v) * response_time_s
+    return lateral and along
+
+
+def _safe_at(model: TaskModel, t, rear: str, front: str, response_time_s: float) -> bool:
+    return distance_safe(model, getattr(t, rear), getattr(t, front), response_time_s)
+
+
+def _band_breaches(model: TaskModel, ticks: Sequence, j: int, end: int, rear: str, front: str,
+                   response_time_s: float) -> list[Breach]:
+    """Breaches of rules 2-4 over the in-band ticks j..end (j: the band's entry, or 0)."""
+    grace = round(response_time_s / model.dt)
+    front_event = 0 if j == 0 else -10 ** 9  # the last tick of the front car's cut-in or braking
+    out: list[Breach] = []
+    for i in range(j, end + 1):
+        t = ticks[i]
+        action_f, action_r = getattr(t, f"{front}_action"), getattr(t, f"{rear}_action")
+        bad = not _safe_at(model, t, rear, front, response_time_s)
+        if i == j and j > 0:  # the entry
+            e0 = ticks[j - 1]
+            if _turned_toward(getattr(e0, front), getattr(t, front), action_f, getattr(e0, rear)):
+                front_event = i
+                if bad:
+                    out.append(Breach(i, front, "cut-in"))
+            if bad and _turned_toward(getattr(e0, rear), getattr(t, rear), action_r, getattr(e0, front)):
+                out.append(Breach(i, rear, "distance"))
+            continue
+        if action_f == Action.DECELERATE.label:
+            front_event = i
+            if bad:
+                out.append(Breach(i, front, "braking"))
+        if bad and (action_r == Action.ACCELERATE.label
+                    or (action_r != Action.DECELERATE.label and i - front_event >= grace)):
+            out.append(Breach(i, rear, "distance"))
+    return out
+
+
+def rule_breaches(model: TaskModel, ticks: Sequence, response_time_s: float = REACTION_S) -> list[Breach]:
+    """Every breach of rules 1-4 by either car over a whole drive up to its first contact (not only
+    those before a contact), in time order: what a careful driver never does, collision or not."""
+    n = next((i for i, t in enumerate(ticks) if t.human is None or t.robot is None), len(ticks))
+    last = next((i for i in range(n) if ticks[i].collision), n - 1)
+    band = [not _apart_laterally(model, ticks[i].human, ticks[i].robot) for i in range(last + 1)]
+    out: list[Breach] = []
+    j = 0
+    while j <= last:
+        if not band[j]:
+            j += 1
+            continue
+        end = j
+        while end + 1 <= last and band[end + 1]:
+            end += 1
+        t0, t1 = ticks[j - 1] if j > 0 else None, ticks[j]
+        if t0 is not None and t1.collision:  # a contact that closed sideways: rule 1
+            out += [Breach(j, car, "turn") for car in ("human", "robot")
+                    if _turned_toward(getattr(t0, car), getattr(t1, car), getattr(t1, f"{car}_action"),
+                                      getattr(t0, "human" if car == "robot" else "robot"))]
+        else:
+            rear, front = ("robot", "human") if t1.robot.y < t1.human.y else ("human", "robot")
+            out += _band_breaches(model, ticks, j, end, rear, front, response_time_s)
+        j = end + 1
+    return sorted(out, key=lambda b: b.tick)
 
 
 def collision_cause(model: TaskModel, ticks: Sequence, response_time_s: float = REACTION_S) -> Cause | None:

@@ -251,3 +251,24 @@ def test_avoidable_says_whether_the_robot_could_have_escaped_a_ram(model):
     robot = CarState(model.car_length + 0.5, model.x_min, model.v_max - 2.0)
     ticks = drive(model, human, robot, [Action.STAY], [Action.STAY])
     assert ticks[-1].collision and not avoidable(model, ticks, "robot")
+
+
+def test_rule_breaches_lists_a_careful_drivers_faults_whether_or_not_they_hit(model):
+    from server.sim.attribution import rule_breaches
+
+    # The robot brakes in front of the human after cutting in close at equal speed, then speeds away:
+    # no contact, but a breach of "no braking in the way".
+    human = CarState(0.0, model.lane_centre(0), 15.0)
+    robot = CarState(model.car_length + 1.5, model.lane_centre(1), 15.0)
+    ticks = drive(model, human, robot, [Action.STAY],
+                  [Action.RIGHT] * 7 + [Action.DECELERATE] * 3 + [Action.ACCELERATE] * 20, max_steps=40)
+    assert not any(t.collision for t in ticks)
+    found = rule_breaches(model, ticks)
+    assert {(b.car, b.rule) for b in found} >= {("robot", "braking")}
+    assert all(b.car == "robot" for b in found)
+    # a drive in which both keep their lanes breaks nothing
+    h, r = side_by_side(model)
+    assert rule_breaches(model, drive(model, h, r, [Action.STAY], [Action.ACCELERATE], 30)) == []
+    # and a side-swipe is the turner's rule 1, at the contact
+    ticks = drive(model, h, r, [Action.LEFT], [Action.STAY], 60)
+    assert [(b.car, b.rule) for b in rule_breaches(model, ticks)] == [("human", "turn")]
