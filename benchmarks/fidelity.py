@@ -99,6 +99,8 @@ def _participant(args: tuple[Run, int, int]) -> list[dict]:
     from server.bots.drivers import make_driver
     from server.bots.virtual import play_trial
     from server.planning.robot import PlannerRobot
+    from server.runtime.headless import robot_could_avoid
+    from server.sim.attribution import rule_breaches
     from server.sim.model import TaskModel
     from server.sim.world import make_world
     from study_protocol import load_protocol
@@ -106,6 +108,7 @@ def _participant(args: tuple[Run, int, int]) -> list[dict]:
 
     run, seed, number = args
     protocol = load_protocol()
+    rho = protocol.responsibility.response_time_s
     model = TaskModel.from_protocol(protocol)
     params = dict(run.params, reflex=run.reflex)
     if run.delay_s is not None:
@@ -119,7 +122,8 @@ def _participant(args: tuple[Run, int, int]) -> list[dict]:
                 continue
             human = make_driver(run.model, protocol, **params)
             robot = PlannerRobot(protocol, spec.alpha, safety_mode=run.safety)
-            result, ticks = play_trial(protocol, model, spec, world, human, robot)
+            snaps: dict = {}
+            result, ticks = play_trial(protocol, model, spec, world, human, robot, snapshots=snaps)
             layer = [t.planner for t in ticks if t.planner and t.planner.get("safety_override") is not None]
             out.append({
                 "alpha": spec.alpha, "road": spec.road_length_m, "collision": result.collision,
@@ -128,6 +132,9 @@ def _participant(args: tuple[Run, int, int]) -> list[dict]:
                 "robot_merge_s": result.robot.merge_time_s, "human_merge_s": result.human.merge_time_s,
                 "reversals": _reversals(ticks), "calls": len(layer),
                 "overrides": sum(bool(p["safety_override"]) for p in layer),
+                "responses": sum(p.get("safety_response") is not None for p in layer),
+                "robot_breaches": sum(b.car == "robot" for b in rule_breaches(model, ticks, rho)),
+                "avoidable": bool(result.collision and robot_could_avoid(model, spec, ticks, snaps, rho)),
             })
     return out
 
@@ -167,6 +174,9 @@ def summarise(trials: list[dict]) -> dict:
         "robot_caused_pct": 100.0 * sum(t["cause"] in ("robot", "both") for t in trials) / max(len(trials), 1),
         "override_pct": 100.0 * sum(t["overrides"] for t in trials) / calls if calls else None,
         "robot_merge_kept_pct": 100.0 * sum(t["robot_merge_s"] is not None for t in trials) / max(len(trials), 1),
+        "response_pct": 100.0 * sum(t.get("responses", 0) for t in trials) / calls if calls else None,
+        "avoidable_by_robot": sum(t.get("avoidable", False) for t in trials),
+        "trials_robot_broke_a_rule": sum(t.get("robot_breaches", 0) > 0 for t in trials),
     }
 
 
@@ -179,7 +189,9 @@ def markdown(name: str, s: dict) -> str:
              f"{s['trials']} trials; collisions {s['collision_pct']:.1f} %, "
              f"robot-caused {s['robot_caused_pct']:.1f} %; "
              f"layer overrides {_fmt(s['override_pct'])} % of planner calls; robot merge time kept for "
-             f"{s['robot_merge_kept_pct']:.1f} % of trials", "",
+             f"{s['robot_merge_kept_pct']:.1f} % of trials; proper responses in {_fmt(s.get('response_pct'))} % "
+             f"of planner calls; collisions the robot could have avoided: {s.get('avoidable_by_robot')}; trials "
+             f"in which the robot broke a rule toward the human: {s.get('trials_robot_broke_a_rule')}", "",
              "| alpha | trials | collisions (robot / human / both caused) | robot fail % (paper) | "
              "human fail % (paper) | robot merge s (SE) | human merge s (SE) | reversals / trial |",
              "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]

@@ -22,6 +22,7 @@ server/runtime/replay.py.)
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import multiprocessing as mp
@@ -114,8 +115,10 @@ def participant_public_id(seed: int, human: HumanSpec, world: str, number: int) 
 # --- one trial, as the server's worker runs it, without real time --------------------------------
 
 def play_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world: World, human: Controller,
-               robot: Controller) -> tuple[TrialResult, list[Tick]]:
-    """Run one trial to its end. The human's action comes from the keys the driver model holds."""
+               robot: Controller, snapshots: dict | None = None) -> tuple[TrialResult, list[Tick]]:
+    """Run one trial to its end. The human's action comes from the keys the driver model holds.
+    `snapshots`, when given, receives a copy of the human driver before each of its decisions, by tick
+    (for server/runtime/headless.py, `robot_could_avoid`)."""
     trial = Trial(protocol, spec, world, model)
     robot.reset(spec.seed)
     human.reset(sub_seed(spec.seed, HUMAN_STREAM))
@@ -123,6 +126,8 @@ def play_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world: Wor
     while not trial.done:
         human_action, keys = None, ""
         if trial.on_road(HUMAN):
+            if snapshots is not None:
+                snapshots[len(trial.ticks) - 1] = copy.deepcopy(human)
             held = keys_for(human.act(trial.observation(HUMAN)).action)
             human_action, keys = action_from_keys(**held), keys_label(held)
         robot_action, info = None, None

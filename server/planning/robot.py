@@ -153,7 +153,9 @@ class PlannerRobot(Controller):
         record["safety_fallback"] = True  # nothing is safe: keep the cars apart longest
         steps = 2 * model.sim_steps_per_planner_step
         apart = safety.apart_steps(model, obs.other, obs.me, steps)
-        apart = np.where(chk.allowed, apart, -1)
+        # not braking in the way of a human behind (a rule of responsibility), while another action is left
+        abiding = chk.allowed & ~safety.brakes_in_the_way(model, obs.other, obs.me, self.response_time_s)
+        apart = np.where(abiding if abiding.any() else chk.allowed, apart, -1)
         longest = {Action(a) for a in np.nonzero(apart == apart.max())[0]}
         chosen = next(a for a in (result.robot_action, *optimal, *Action) if a in longest)
         return chosen, result

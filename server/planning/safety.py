@@ -184,6 +184,18 @@ def viable_safe(model: TaskModel, human: CarState, robot: CarState, response_tim
     return SafetyCheck("viable", safe, ra)
 
 
+def brakes_in_the_way(model: TaskModel, human: CarState, robot: CarState, response_time_s: float = REACTION_S
+                      ) -> np.ndarray:
+    """(N_ACTIONS,) bool: robot actions that brake in the way of a human behind it in its band (the
+    human's distance unsafe after the step, the human keeping its speed)."""
+    out = np.zeros(N_ACTIONS, dtype=bool)
+    if abs(human.x - robot.x) < model.car_width and human.y < robot.y:
+        r1, h1 = model.step(robot, Action.DECELERATE), model.step(human, Action.STAY)
+        out[Action.DECELERATE] = h1.y < r1.y and (r1.y - h1.y - model.car_length
+                                                  < _keep(model, np.array(h1.v - r1.v), response_time_s))
+    return out
+
+
 def _keep(model: TaskModel, dv: np.ndarray, response_time_s: float) -> np.ndarray:
     """d_keep of server/sim/attribution.py on arrays of closing speeds (rear minus front)."""
     dv = np.maximum(dv, 0.0)
@@ -271,23 +283,23 @@ class Response:
 
 def proper_response(model: TaskModel, human_before: CarState | None, human: CarState, robot: CarState,
                     chosen: Action, safe: np.ndarray, lookahead_s: float) -> Response | None:
-    """None when the robot's chosen action keeps it apart, over `lookahead_s`, from the human holding the
-    action the robot saw it take (and from a human who keeps its speed); else the safe actions that do
-    (`avoiding`), or, when none does, those that stay apart longest against it."""
+    """A human closing on the robot: holding the action the robot saw it take, it would reach the robot
+    within `lookahead_s` though the robot kept its lane and speed. None when it would not, or when the
+    robot's chosen action already keeps apart from it; else the safe actions that keep apart from it
+    (`avoiding`; those that also keep apart from a human who keeps its speed first), or, when none
+    does, those that stay apart longest."""
     steps = max(1, round(lookahead_s / model.dt))
     seen = Action.STAY if human_before is None else observed_action(model, human_before, human)
-    threats = [seen] if seen == Action.STAY else [seen, Action.STAY]
-    per = [contact_steps(model, human, a, robot, steps) for a in threats]
-    if all(p[chosen] > steps for p in per):
+    per_seen = contact_steps(model, human, seen, robot, steps)
+    if per_seen[Action.STAY] > steps or per_seen[chosen] > steps:
         return None
-    threat = next(a for a, p in zip(threats, per, strict=True) if p[chosen] <= steps)
-    apart_all = np.logical_and.reduce([p > steps for p in per]) & safe
-    apart_seen = (per[0] > steps) & safe
-    avoiding = apart_all if apart_all.any() else apart_seen
+    per_still = per_seen if seen == Action.STAY else contact_steps(model, human, Action.STAY, robot, steps)
+    apart_seen = (per_seen > steps) & safe
+    apart_both = apart_seen & (per_still > steps)
+    avoiding = apart_both if apart_both.any() else apart_seen
     best_apart = np.zeros(N_ACTIONS, dtype=bool)
     if not avoiding.any() and safe.any():
-        worst = np.minimum.reduce(per)
-        longest = np.where(safe, worst, -1)
-        if longest.max() > worst[chosen]:
+        longest = np.where(safe, per_seen, -1)
+        if longest.max() > per_seen[chosen]:
             best_apart = longest == longest.max()
-    return Response(threat, avoiding, best_apart)
+    return Response(seen, avoiding, best_apart)
