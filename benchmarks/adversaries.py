@@ -55,7 +55,8 @@ def _participant(args: tuple[str, str, int, int]) -> list[dict]:
         responses = [t.planner.get("safety_response") for t in ticks if t.planner]
         out.append({"alpha": spec.alpha, "collision": result.collision, "cause": result.collision_cause,
                     "avoidable_path": bool(result.collision and avoidable(model, ticks, "robot", rho)),
-                    "avoidable": bool(result.collision and robot_could_avoid(model, spec, ticks, snaps, rho)),
+                    "avoidable": bool(result.collision and robot_could_avoid(model, spec, ticks, snaps, rho,
+                                                                           protocol.trial.time_cap_s)),
                     "robot_breaches": sum(b.car == "robot" for b in rule_breaches(model, ticks, rho)),
                     "robot_success": result.robot.success, "responses": sum(r is not None for r in responses)})
     return out

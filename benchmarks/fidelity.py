@@ -134,7 +134,8 @@ def _participant(args: tuple[Run, int, int]) -> list[dict]:
                 "overrides": sum(bool(p["safety_override"]) for p in layer),
                 "responses": sum(p.get("safety_response") is not None for p in layer),
                 "robot_breaches": sum(b.car == "robot" for b in rule_breaches(model, ticks, rho)),
-                "avoidable": bool(result.collision and robot_could_avoid(model, spec, ticks, snaps, rho)),
+                "avoidable": bool(result.collision and robot_could_avoid(model, spec, ticks, snaps, rho,
+                                                                           protocol.trial.time_cap_s)),
             })
     return out
 

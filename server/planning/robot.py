@@ -166,7 +166,7 @@ class PlannerRobot(Controller):
         robot that the chosen action does not escape, when a safe action does (or keeps apart longer),
         takes the best of those by plan value, though the joint plan's value drops."""
         resp = safety.proper_response(self.params.model, self._human_before, obs.other, obs.me, chosen, chk.safe,
-                                      self.lookahead_s)
+                                      self.lookahead_s, obs.road_length_m)
         if resp is None:
             return chosen, shown, record
         options = resp.avoiding if resp.avoiding.any() else resp.best_apart

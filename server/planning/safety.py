@@ -253,22 +253,25 @@ def observed_action(model: TaskModel, before: CarState, now: CarState) -> Action
     return best
 
 
-def contact_steps(model: TaskModel, human: CarState, human_action: Action, robot: CarState, steps: int
-                  ) -> np.ndarray:
+def contact_steps(model: TaskModel, human: CarState, human_action: Action, robot: CarState, steps: int,
+                  road_length_m: float = float("inf")) -> np.ndarray:
     """Per robot action held (turns stop at the road's edge), the first simulation step at which the
-    footprints touch while the human holds `human_action` (`steps + 1`: they stay apart)."""
+    footprints touch while the human holds `human_action` (`steps + 1`: they stay apart; a car that
+    has passed the road's end has left it and touches nothing)."""
     acts = np.arange(N_ACTIONS)
     hy, hx, hv = (np.full(N_ACTIONS, c, dtype=float) for c in human)
     ry, rx, rv = (np.full(N_ACTIONS, c, dtype=float) for c in robot)
     h_act = np.full(N_ACTIONS, int(human_action))
     first = np.full(N_ACTIONS, steps + 1)
+    gone = np.zeros(N_ACTIONS, dtype=bool)
     for k in range(1, steps + 1):
         h_now = np.where(_allowed_here(model, hx, h_act), h_act, Action.STAY)
         r_now = np.where(_allowed_here(model, rx, acts), acts, Action.STAY)
         hy, hx, hv = model.step_arrays(hy, hx, hv, h_now)
         ry, rx, rv = model.step_arrays(ry, rx, rv, r_now)
         hit = (np.abs(hy - ry) < model.car_length + MARGIN_M) & (np.abs(hx - rx) < model.car_width + MARGIN_M)
-        first = np.where(hit & (first > steps), k, first)
+        gone |= (hy >= road_length_m) | (ry >= road_length_m)
+        first = np.where(hit & ~gone & (first > steps), k, first)
     return first
 
 
@@ -282,21 +285,27 @@ class Response:
 
 
 def proper_response(model: TaskModel, human_before: CarState | None, human: CarState, robot: CarState,
-                    chosen: Action, safe: np.ndarray, lookahead_s: float) -> Response | None:
+                    chosen: Action, safe: np.ndarray, lookahead_s: float, road_length_m: float = float("inf")
+                    ) -> Response | None:
     """A human closing on the robot: holding the action the robot saw it take, it would reach the robot
     within `lookahead_s` though the robot kept its lane and speed. None when it would not, or when the
     robot's chosen action already keeps apart from it; else the safe actions that keep apart from it
-    (`avoiding`; those that also keep apart from a human who keeps its speed first), or, when none
-    does, those that stay apart longest."""
+    (`avoiding`; those that also keep apart from a human who keeps its speed first, and of those the
+    ones that stay apart longest against every human action held, so that a human who reacts is
+    escaped too), or, when none does, those that stay apart longest against the seen action."""
     steps = max(1, round(lookahead_s / model.dt))
     seen = Action.STAY if human_before is None else observed_action(model, human_before, human)
-    per_seen = contact_steps(model, human, seen, robot, steps)
+    per_seen = contact_steps(model, human, seen, robot, steps, road_length_m)
     if per_seen[Action.STAY] > steps or per_seen[chosen] > steps:
         return None
-    per_still = per_seen if seen == Action.STAY else contact_steps(model, human, Action.STAY, robot, steps)
+    per_still = per_seen if seen == Action.STAY else contact_steps(model, human, Action.STAY, robot, steps,
+                                                                   road_length_m)
     apart_seen = (per_seen > steps) & safe
     apart_both = apart_seen & (per_still > steps)
     avoiding = apart_both if apart_both.any() else apart_seen
+    if avoiding.sum() > 1:  # the most robust of them: apart longest against every human action held
+        worst = np.where(avoiding, apart_steps(model, human, robot, steps), -1)
+        avoiding = worst == worst.max()
     best_apart = np.zeros(N_ACTIONS, dtype=bool)
     if not avoiding.any() and safe.any():
         longest = np.where(safe, per_seen, -1)

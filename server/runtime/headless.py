@@ -58,17 +58,17 @@ def run_trial_with_snapshots(protocol: Protocol, spec: TrialSpec, world: World, 
 
 
 def robot_could_avoid(model: TaskModel, spec: TrialSpec, ticks: list[Tick], snaps: dict[int, Controller],
-                      response_time_s: float = REACTION_S) -> bool:
+                      response_time_s: float = REACTION_S, time_cap_s: float = 40.0) -> bool:
     """Whether the robot could have avoided a collision without breaking a rule toward the human: from
     some tick between the danger's onset and the contact (server/sim/attribution.py, `judge`), holding
     one action (turns stop at the road's edge) that never turns toward the human nor brakes in its
     way, against the human as it would have reacted (its controller's copy from that tick, on the task
-    model's dynamics), the cars stay apart through the contact's tick plus the response time, or until
-    a car leaves the road. False without a collision."""
+    model's dynamics), the cars stay apart for good: until a car leaves the road, or to the time cap.
+    False without a collision."""
     jd = judge(model, ticks, response_time_s)
     if jd is None:
         return False
-    end = jd.contact + round(response_time_s / model.dt)
+    end = max(jd.contact, round(time_cap_s / model.dt))
     for i in range(jd.onset, jd.contact):
         if i not in snaps or ticks[i].human is None or ticks[i].robot is None:
             continue

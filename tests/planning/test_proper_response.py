@@ -79,7 +79,8 @@ def _breaches_and_causes(protocol, model, human_factory, participants: int):
             robot = PlannerRobot(protocol, spec.alpha)
             result, ticks, snaps = run_trial_with_snapshots(protocol, spec, world, human_factory(), robot)
             out.append((spec, result, [b for b in rule_breaches(model, ticks, rho) if b.car == "robot"],
-                        result.collision and robot_could_avoid(model, spec, ticks, snaps, rho)))
+                        result.collision and robot_could_avoid(model, spec, ticks, snaps, rho,
+                                                                           protocol.trial.time_cap_s)))
     return out
 
 
