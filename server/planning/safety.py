@@ -287,28 +287,36 @@ class Response:
 def proper_response(model: TaskModel, human_before: CarState | None, human: CarState, robot: CarState,
                     chosen: Action, safe: np.ndarray, lookahead_s: float, road_length_m: float = float("inf")
                     ) -> Response | None:
-    """A human closing on the robot: holding the action the robot saw it take, it would reach the robot
-    within `lookahead_s` though the robot kept its lane and speed. None when it would not, or when the
-    robot's chosen action already keeps apart from it; else the safe actions that keep apart from it
-    (`avoiding`; those that also keep apart from a human who keeps its speed first, and of those the
-    ones that stay apart longest against every human action held, so that a human who reacts is
-    escaped too), or, when none does, those that stay apart longest against the seen action."""
+    """A human closing on the robot: holding the action the robot saw it take (or, behind the robot in
+    its band, speeding up), it would reach the robot within `lookahead_s` though the robot kept its lane
+    and speed. None when it would not, or when the robot's chosen action already keeps apart from it;
+    else the safe actions that keep apart from it (`avoiding`; those that also keep apart from a human
+    who keeps its speed first, and of those the ones that stay apart longest against every human
+    action held, so that a human who reacts is escaped too), or, when none does, those that stay apart
+    longest against it."""
     steps = max(1, round(lookahead_s / model.dt))
     seen = Action.STAY if human_before is None else observed_action(model, human_before, human)
-    per_seen = contact_steps(model, human, seen, robot, steps, road_length_m)
-    if per_seen[Action.STAY] > steps or per_seen[chosen] > steps:
+    threats = [seen]
+    if human.y < robot.y and abs(human.x - robot.x) < model.car_width and seen != Action.ACCELERATE:
+        threats.append(Action.ACCELERATE)  # a human behind in the band may speed up at any tick
+    per = {a: contact_steps(model, human, a, robot, steps, road_length_m) for a in threats}
+    closing = [a for a in threats if per[a][Action.STAY] <= steps]
+    if not closing or all(per[a][chosen] > steps for a in closing):
         return None
-    per_still = per_seen if seen == Action.STAY else contact_steps(model, human, Action.STAY, robot, steps,
-                                                                   road_length_m)
-    apart_seen = (per_seen > steps) & safe
-    apart_both = apart_seen & (per_still > steps)
-    avoiding = apart_both if apart_both.any() else apart_seen
+    apart = np.logical_and.reduce([per[a] > steps for a in closing]) & safe
+    if not apart.any():
+        apart = (per[closing[0]] > steps) & safe
+    still = per[Action.STAY] if Action.STAY in per else contact_steps(model, human, Action.STAY, robot, steps,
+                                                                      road_length_m)
+    apart_both = apart & (still > steps)
+    avoiding = apart_both if apart_both.any() else apart
     if avoiding.sum() > 1:  # the most robust of them: apart longest against every human action held
         worst = np.where(avoiding, apart_steps(model, human, robot, steps), -1)
         avoiding = worst == worst.max()
     best_apart = np.zeros(N_ACTIONS, dtype=bool)
     if not avoiding.any() and safe.any():
-        longest = np.where(safe, per_seen, -1)
-        if longest.max() > per_seen[chosen]:
+        soonest = np.minimum.reduce([per[a] for a in closing])
+        longest = np.where(safe, soonest, -1)
+        if longest.max() > soonest[chosen]:
             best_apart = longest == longest.max()
-    return Response(seen, avoiding, best_apart)
+    return Response(closing[0], avoiding, best_apart)
