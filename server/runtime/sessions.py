@@ -258,6 +258,11 @@ class SessionManager:
             return lt
 
     async def keys(self, lt: LiveTrial, keys: m.Keys) -> None:
+        """Pass the participant's keys to the trial's worker, while the trial runs: once it has ended
+        the worker is back in the pool and may drive another participant's trial, so late keys (a page
+        that sent them before it read the trial's end) are dropped."""
+        if lt.state == "ended":
+            return
         lt.worker.send(keys)
 
     async def pong(self, lt: LiveTrial, ws: WebSocket, ping_id: int) -> None:
