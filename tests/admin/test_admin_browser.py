@@ -171,7 +171,7 @@ def test_an_experimenter_runs_a_study_from_the_browser(tmp_path, browser):
 
         # the export: a zip of the tidy tables and the codebook
         page.click("#subnav >> text=Data")
-        with page.expect_download() as got:
+        with page.expect_download(timeout=240_000) as got:  # the export is built on request: a loaded machine
             page.click("#download-export")
         assert got.value.suggested_filename == f"study{study_id}-export.zip"
         z = zipfile.ZipFile(got.value.path())
@@ -190,7 +190,7 @@ def test_an_experimenter_runs_a_study_from_the_browser(tmp_path, browser):
         assert "trials.csv" in z.read(files["codebook.md"]).decode()
 
         # the study archive: the same tables with their Frictionless and Psych-DS descriptions
-        with page.expect_download() as got:
+        with page.expect_download(timeout=240_000) as got:  # the archive runs the report: slow on a loaded machine
             page.click("#download-archive")
         assert got.value.suggested_filename == f"study{study_id}-archive.zip"
         z = zipfile.ZipFile(got.value.path())

@@ -284,7 +284,7 @@ def test_a_node_killed_mid_drive_loses_nothing_acknowledged(cluster):
         people: list[Driving] = []
         # participants until both nodes have at least one (the hash decides), each through its practice
         # trial and its answers (acknowledged) on its node
-        while len(people) < 8:
+        while len(people) < 16:  # a node nginx took as failed under load gets none for fail_timeout
             batch = [Driving(cluster, _join(cluster.nginx.base, cluster.links["drive"], client))
                      for _ in range(4 if not people else 1)]
             await asyncio.gather(*(practice(p) for p in batch))

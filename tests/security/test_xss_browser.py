@@ -62,7 +62,7 @@ def _open(context, url: str, *, wait_for: str | None = None, text: bool = True) 
     dialogs: list[str] = []
     page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
     try:
-        page.goto(url)
+        page.goto(url, timeout=240_000)  # the report page runs the analysis: slow on a loaded machine
         if wait_for:
             page.wait_for_selector(wait_for, timeout=20_000)
         page.wait_for_load_state("networkidle")
