@@ -5,12 +5,9 @@ and its indicator blinking. A browser without WebGL is told so before the consen
 
 from __future__ import annotations
 
-import io
-import time
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from server.db import queries
 from tests.browser.pages import join_and_answer_demographics
@@ -48,193 +45,152 @@ def _first_person_protocol():
     })
 
 
-def _look(page, where: str, face: str, height: float = 0.675) -> dict | None:
-    """Stop the drawing and return the last drawn frame with the screen position of the middle of the
-    robot car's `face` ("rear" or "front": the body's box, 0.3-1.05 m up) and of its indicator lamps (front and rear, on
-    the signalled side) in picture `where`; None without a robot. The drawing stays stopped until `_go_on`."""
-    return page.evaluate("""([where, face, height, halfLength]) => {
-        const d = window.__driveDebug;
-        d.hold(true);
-        const f = d.frame;
-        if (!f || !f.robot || !f.human) return null;
-        const v = d.view;
-        const side = f.robot_signal;
-        const lamp = (end) => {
-            if (!side) return null;
-            const p = v.lampPosition("robot", side, end);
-            return p && v.project(p.x, p.y, p.height, where);
-        };
-        const faceY = f.robot.y + (face === "front" ? halfLength : -halfLength);
-        return { human: f.human, robot: f.robot, signal: side, centre: v.project(f.robot.x, faceY, height, where),
-                 front: lamp("front"), rear: lamp("rear"), face_y: faceY };
-    }""", [where, face, height, CAR_LENGTH_M / 2])
+def _share(px: list[int], colour: str, tol: int) -> float:
+    """Fraction of the pixels (RGBA, as the page read them) within `tol` of `colour` (each channel)."""
+    rgb = np.array(px, dtype=int).reshape(-1, 4)[:, :3]
+    return float((np.abs(rgb - _rgb(colour)).max(axis=-1) <= tol).mean())
 
 
-def _go_on(page) -> None:
-    page.evaluate("() => window.__driveDebug.hold(false)")
-
-
-def _shot(page) -> np.ndarray:
-    return np.array(Image.open(io.BytesIO(page.locator("canvas#road").screenshot())).convert("RGB")).astype(int)
-
-
-def _share_near(img: np.ndarray, x: float, y: float, half: int, colour: str, tol: int) -> float:
-    """Fraction of the pixels in the (2 half + 1)^2 box at (x, y) within `tol` of `colour` (each channel)."""
-    xi, yi = int(round(x)), int(round(y))
-    box = img[max(0, yi - half):yi + half + 1, max(0, xi - half):xi + half + 1]
-    return float((np.abs(box - _rgb(colour)).max(axis=-1) <= tol).mean())
-
-
-def _lamp_state(page, where: str, end: str) -> str | None:
-    """"lit" or "dark" at the spot of the robot's signalling lamp (`end`: "front" or "rear") in picture
-    `where`; None when it does not signal, the lamp is not in that picture, or the spot shows neither."""
-    look = _look(page, where, end)
-    try:
-        spot = look and look[end]
-        if not spot:
-            return None
-        img = _shot(page)
-    finally:
-        _go_on(page)
-    if _share_near(img, spot["x"], spot["y"], 1, INDICATOR_ON, 60) >= 1 / 3:
+def _lamp_state(px: list[int] | None) -> str | None:
+    """"lit" or "dark" for the 3x3 pixels at a lamp's spot; None when the spot shows neither."""
+    if not px:
+        return None
+    if _share(px, INDICATOR_ON, 60) >= 1 / 3:
         return "lit"
-    if _share_near(img, spot["x"], spot["y"], 1, INDICATOR_OFF, 40) >= 1 / 3:
+    if _share(px, INDICATOR_OFF, 40) >= 1 / 3:
         return "dark"
     return None
 
 
-# In the page, on every drawn picture until it finds one (or `stop`): the robot signalling, clear of the
-# participant's car (CLEAR_M ahead or behind, so that no part of that car hides its lamp) on the watched
-# side, with its lamp and the middle of that end of the car (6 px inside the picture: the car is in view,
-# not just the lamp's point at a picture's edge) in one of `pictures`. There it freezes the drawn state at
-# once and records the picture. Watched by the page itself, frame by frame, so that a loaded machine,
-# slow to answer the test, cannot let the moment pass between two looks.
-WATCH_LAMP = """([ahead, clear, pictures, end, halfLength, height]) => {
+BLINK_STEPS_MS = [100 * k for k in range(10)]  # the clocks the frozen moment is drawn at: over 1 s, more
+# than a blink period (web/common/road.js, BLINK_HZ 1.5), in steps shorter than half of one
+
+# Armed in the page at the start of a drive: on every picture drawn (`__driveDebug.onDraw`, called in
+# the very task that drew it) it looks for the moments the test checks, and reads the pixels it needs
+# there and then (from the WebGL canvas before it is shown: the picture just drawn), so that nothing
+# depends on how slowly a loaded machine answers the test; the test asserts on the record afterwards.
+#  - car: the first picture with the robot more than GAP_M ahead (ahead=true) or behind, the middle of
+#    its rear (front) face 6 px inside the windscreen (a mirror: rear-view, left or right): the pixels
+#    there and 3.5 m beside it (the other lane, a control);
+#  - lamp (needLamp): the first picture with the robot signalling, clear of the participant's car
+#    (CLEAR_M ahead or behind, so no part of that car hides its lamp) on that side, with its rear (front)
+#    lamp and the middle of that face 6 px inside one of the pictures: that moment is drawn again at the
+#    clocks of BLINK_STEPS_MS (the blink is a function of the renderer's clock), and for each the
+#    lamp's spot is read, with what the page's indicatorLit says of that clock.
+# `far`: the robot has been more than FAR_M away on that side (the lamp is no longer looked for).
+# `done`: the car was seen and the lamp too (or not needed, or far); an error is recorded, not thrown.
+WATCH = """async ([ahead, gapM, clearM, farM, needLamp, steps, halfLength, height]) => {
+    const { indicatorLit } = await import("/web/common/road.js");
     const d = window.__driveDebug;
-    const w = { frozen: null, stopped: false };
-    window.__lampWatch = w;
+    const w = { car: null, lamp: null, far: false, done: false, error: null, gap: null };
+    window.__fpWatch = w;
+    const pictures = ahead ? ["main"] : ["rear", "left", "right"];
+    const end = ahead ? "rear" : "front";
     const inside = (p, r) => !!p && !!r && r.x + 6 <= p.x && p.x <= r.x + r.w - 6
                                       && r.y + 6 <= p.y && p.y <= r.y + r.h - 6;
-    const look = () => {
-        if (w.stopped || w.frozen || window.__driveDebug !== d) return;
-        const f = d.frame, v = d.view;
-        if (f && f.robot && f.human && f.robot_signal && v) {
+    const crop = (p, half) => {  // RGBA of the (2 half + 1)^2 box at the CSS point p, as just drawn
+        const c = d.view.canvas, n = 2 * half + 1;
+        const sx = c.width / c.clientWidth, sy = c.height / c.clientHeight;
+        const box = document.createElement("canvas");
+        box.width = box.height = n;
+        const ctx = box.getContext("2d", { willReadFrequently: true });
+        ctx.drawImage(c, Math.round(p.x * sx) - half, Math.round(p.y * sy) - half, n, n, 0, 0, n, n);
+        return Array.from(ctx.getImageData(0, 0, n, n).data);
+    };
+    d.onDraw = ({ sample, now, frame: f }) => {
+        try {
+            if (w.done || !f || !f.robot || !f.human) return;
+            const v = d.view;
             const gap = f.robot.y - f.human.y;
-            if ((gap > 0) === ahead && Math.abs(gap) >= clear) {
-                const faceY = f.robot.y + (end === "front" ? halfLength : -halfLength);
+            const onSide = (gap > 0) === ahead;
+            w.gap = gap;
+            if (onSide && Math.abs(gap) > farM) w.far = true;
+            const faceY = f.robot.y + (ahead ? -halfLength : halfLength);
+            if (!w.car && onSide && Math.abs(gap) > gapM) {
+                for (const where of pictures) {
+                    const c = v.project(f.robot.x, faceY, height, where);
+                    if (!inside(c, v.rects[where])) continue;
+                    const s = v.project(f.robot.x + (f.robot.x < 4 ? 3.5 : -3.5), faceY, height, where);
+                    w.car = { where, gap, human: f.human, robot: f.robot, centre: c, centre_px: crop(c, 1),
+                              side: s, side_px: s && crop(s, 1) };
+                    break;
+                }
+                if (!w.car && Math.abs(gap) > 3 * farM) {
+                    w.error = `the robot ${gap.toFixed(1)} m away was in none of ${pictures}`;
+                }
+            }
+            if (needLamp && !w.lamp && !w.far && f.robot_signal && onSide && Math.abs(gap) >= clearM) {
                 for (const where of pictures) {
                     const p = v.lampPosition("robot", f.robot_signal, end);
                     const lamp = p && v.project(p.x, p.y, p.height, where);
-                    if (lamp && inside(v.project(f.robot.x, faceY, height, where), v.rects[where])) {
-                        d.freeze(true);
-                        w.frozen = where;
-                        return;
+                    if (!lamp || !inside(v.project(f.robot.x, faceY, height, where), v.rects[where])) continue;
+                    const shots = [];
+                    for (const step of steps) {
+                        const t = now + step;
+                        const g = d.draw(sample, t);
+                        const q = g && g.robot_signal && v.lampPosition("robot", g.robot_signal, end);
+                        const spot = q && v.project(q.x, q.y, q.height, where);
+                        shots.push({ now_ms: t, lit: indicatorLit(t), signal: g && g.robot_signal,
+                                     spot, px: spot && crop(spot, 1) });
                     }
+                    d.draw(sample, now);  // the picture as it was; the next one is drawn at the real clock
+                    w.lamp = { where, gap, signal: f.robot_signal, shots };
+                    break;
                 }
             }
+            w.done = !!w.error || (!!w.car && (!needLamp || !!w.lamp || w.far));
+        } catch (e) {
+            w.error = String((e && e.stack) || e);
+            w.done = true;
         }
-        requestAnimationFrame(look);
+        if (w.done && d.onDraw) d.onDraw = null;
     };
-    requestAnimationFrame(look);
 }"""
 
+# the watch is done, or the drive it watched draws no more (it ended, or its page has gone)
+WATCH_OVER = """() => { const w = window.__fpWatch;
+    return !w || w.done || !window.__driveDebug || window.__driveDebug.over; }"""
 
-def _hold_key_until(page, key: str, ahead: bool, timeout_s: float, lamps: set) -> None:
-    """Hold `key` until the robot is GAP_M ahead of (ahead=True) or behind the participant's car. On the
-    way the page watches for the robot signalling clear of the participant's car with its lamp in a
-    picture (its rear lamp through the windscreen when ahead, its front lamp in a mirror when behind:
-    WATCH_LAMP) and freezes the drawing there; the test then adds what the lamp's spot shows over time to
-    `lamps` (`_blink_states`), until both states are seen: the key stays held for that past GAP_M, up to
-    FAR_M. `timeout_s` bounds the whole wait, which ends on the state, never on the clock."""
-    pictures, end = (("main",), "rear") if ahead else (("rear", "left", "right"), "front")
 
-    def arm() -> None:
-        page.evaluate(WATCH_LAMP, [ahead, CLEAR_M, list(pictures), end, CAR_LENGTH_M / 2, 0.675])
+def _arm(page, ahead: bool, lamps: set) -> None:
+    """Arm WATCH for the drive starting (before its countdown ends: nothing is missed)."""
+    need_lamp = lamps != {"lit", "dark"}
+    page.evaluate(WATCH, [ahead, GAP_M, CLEAR_M, FAR_M, need_lamp, BLINK_STEPS_MS, CAR_LENGTH_M / 2, 0.675])
 
-    page.keyboard.down(key)
+
+def _watched(page, key: str, ahead: bool) -> dict:
+    """With `key` held, wait (on the page's state, never on the clock) until the watch is done or the
+    drive draws no more; then let go of the key. Returns the watch's record."""
     try:
-        if lamps != {"lit", "dark"}:
-            arm()
-        stop = time.monotonic() + timeout_s
-        while time.monotonic() < stop:
-            where = page.evaluate("() => window.__lampWatch?.frozen ?? null")
-            if where and lamps != {"lit", "dark"}:
-                lamps |= _blink_states(page, where, end, frozen=True)
-                if lamps != {"lit", "dark"}:
-                    arm()  # that frozen state had lost its signal: watch for the next one
-                continue  # that took a while: look at the drive again
-            f = page.evaluate(FRAME)
-            if f and f.get("robot") and f.get("human"):
-                gap = f["robot"]["y"] - f["human"]["y"]
-                there = (gap > GAP_M) if ahead else (gap < -GAP_M)
-                watching = f.get("robot_signal") and lamps != {"lit", "dark"} and (gap > 0) == ahead
-                if there and (not watching or abs(gap) >= FAR_M):
-                    return
-            page.wait_for_timeout(60)
-        raise AssertionError(f"the other car never got {'ahead' if ahead else 'behind'} with {key} held: {f}")
+        page.wait_for_function(WATCH_OVER, polling=100, timeout=180_000)
     finally:
         page.keyboard.up(key)
-        page.evaluate("""() => { const w = window.__lampWatch;
-            if (w) { w.stopped = true; if (w.frozen) window.__driveDebug?.freeze(false); } }""")
+    w = page.evaluate("() => window.__fpWatch")
+    assert w["error"] is None, w["error"]
+    assert w["done"], f"the drive ended before the robot got {'ahead' if ahead else 'behind'}: gap {w['gap']}"
+    return w
 
 
-def _inside(point: dict | None, rect: dict, margin: float = 6) -> bool:
-    return bool(point) and (rect["x"] + margin <= point["x"] <= rect["x"] + rect["w"] - margin
-                            and rect["y"] + margin <= point["y"] <= rect["y"] + rect["h"] - margin)
-
-
-BLINK_WAIT_S = 60.0  # at most, for both states of the frozen lamp (a few blink periods on an idle machine)
-
-
-def _blink_states(page, where: str, end: str, frozen: bool = False) -> set[str]:
-    """With the drawn state frozen where the robot signals and its lamp (`end`) is in picture `where`,
-    what the lamp's spot shows while the renderer draws that state over and over, until both states
-    are seen (or BLINK_WAIT_S): the blink is the renderer's, by its clock, and the frozen state does not
-    move on, so however slowly a loaded machine draws, the lamp is seen lit and dark in the end. Empty
-    when the frozen state has no signal. `frozen`: the page froze it already (WATCH_LAMP)."""
-    if not frozen:
-        page.evaluate("() => window.__driveDebug.freeze(true)")
-    seen: set[str] = set()
-    try:
-        page.wait_for_timeout(50)  # one draw of the frozen state
-        if not (page.evaluate(FRAME) or {}).get("robot_signal"):
-            return seen
-        stop = time.monotonic() + BLINK_WAIT_S
-        while time.monotonic() < stop and seen != {"lit", "dark"}:
-            state = _lamp_state(page, where, end)
-            if state:
-                seen.add(state)
-            page.wait_for_timeout(40)
-    finally:
-        page.evaluate("() => window.__driveDebug.freeze(false)")
-    return seen
-
-
-def _mirror_showing_robot(page) -> str:
-    """The mirror showing the middle of the robot car's front, at least 6 px inside its frame."""
-    for mirror in ("rear", "left", "right"):
-        look = _look(page, mirror, "front")
-        rect = page.evaluate("([m]) => window.__driveDebug.view.rects[m]", [mirror])
-        _go_on(page)
-        if look and _inside(look["centre"], rect):
-            return mirror
-    raise AssertionError(f"the car behind is in no mirror: {page.evaluate(FRAME)}")
-
-
-def _check_car(page, where: str, colour: str, face: str) -> None:
-    """The robot car's colour where the projection puts the middle of its `face` in picture `where`."""
-    look = _look(page, where, face)
-    assert look is not None and look["centre"] is not None, (where, look)
-    img = _shot(page)
-    _go_on(page)
-    c = look["centre"]
+def _check_car(car: dict, colour: str) -> None:
+    """The robot car's colour where the projection put the middle of its face in that picture."""
     # the car is there in its own colour (unlit material: exact but for antialiasing) ...
-    assert _share_near(img, c["x"], c["y"], 1, colour, 10) > 0.5, (where, look, img[int(c["y"]), int(c["x"])])
+    assert _share(car["centre_px"], colour, 10) > 0.5, car
     # ... and not 3.5 m beside it (towards the road's middle: the other lane), a control for the check above
-    side = page.evaluate("""([where, x, y]) => window.__driveDebug.view.project(x, y, 0.675, where)""",
-                         [where, look["robot"]["x"] + (3.5 if look["robot"]["x"] < 4 else -3.5), look["face_y"]])
-    if side is not None:
-        assert _share_near(img, side["x"], side["y"], 1, colour, 10) < 0.5, (where, look, side)
+    if car["side"] is not None:
+        assert _share(car["side_px"], colour, 10) < 0.5, car
+
+
+def _blink_states(lamp: dict | None) -> set[str]:
+    """What the lamp's spot showed at each clock the moment was drawn at; each state seen is the one
+    the page's indicatorLit gives for that clock (the drawn lamp follows the blink)."""
+    seen: set[str] = set()
+    for shot in (lamp or {}).get("shots", []):
+        assert shot["signal"] == lamp["signal"], lamp  # the same moment, drawn again
+        state = _lamp_state(shot["px"])
+        if state:
+            assert state == ("lit" if shot["lit"] else "dark"), shot
+            seen.add(state)
+    return seen
 
 
 @pytest.fixture(scope="module")
@@ -269,20 +225,24 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
         assert view == "first-person"
         # the key goes down during the countdown (a key held then counts from the start): however slow
         # the machine, the participant brakes or speeds up from the first tick, not some metres later
-        key = "ArrowDown" if alpha == 1.0 else "ArrowUp"
+        # brake: the selfish robot passes, ahead through the windscreen (signalling, to move over);
+        # speed up: the considerate robot drops behind, into a mirror (the rear-view one or a side one)
+        ahead = alpha == 1.0
+        _arm(page, ahead, lamps)
+        key = "ArrowDown" if ahead else "ArrowUp"
         page.keyboard.down(key)
         page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)
         assert page.evaluate("() => window.__driveDebug.viewKind") == "first-person"
-        if alpha == 1.0:
-            # brake: the selfish robot passes, ahead through the windscreen (signalling, to move over)
-            _hold_key_until(page, key, ahead=True, timeout_s=60, lamps=lamps)
-            _check_car(page, "main", colour, "rear")
-            seen.add("ahead")
-        else:
-            # speed up: the considerate robot drops behind, into a mirror (the rear-view one or a side one)
-            _hold_key_until(page, key, ahead=False, timeout_s=60, lamps=lamps)
-            _check_car(page, _mirror_showing_robot(page), colour, "front")
-            seen.add("behind")
+        w = _watched(page, key, ahead)
+        assert w["car"] is not None, w
+        assert w["car"]["where"] in (("main",) if ahead else ("rear", "left", "right")), w["car"]
+        _check_car(w["car"], colour)
+        lamps |= _blink_states(w["lamp"])
+        print(f"\n{'ahead' if ahead else 'behind'}: car in {w['car']['where']} at {w['car']['gap']:.1f} m"
+              + (f"; lamp in {w['lamp']['where']} at {w['lamp']['gap']:.1f} m: "
+                 + "".join({"lit": "*", "dark": ".", None: "?"}[_lamp_state(x["px"])] for x in w["lamp"]["shots"])
+                 if w["lamp"] else "; no lamp"))
+        seen.add("ahead" if ahead else "behind")
     assert seen == {"ahead", "behind"}
     # the lamp's spot was seen both lit and dark while the robot signalled: the indicator blinks
     assert lamps == {"lit", "dark"}, lamps

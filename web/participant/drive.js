@@ -4,9 +4,11 @@
 // the first-person view). Both draw the same interpolated frames (FrameBuffer).
 //
 // Test hook: with `debug=view` in the page's query string, `window.__driveDebug` gives the view
-// drawing now, the frame it drew last, hold(true|false) to stop and restart the drawing (the drive
-// goes on), so a test can read the picture against the state it shows, and freeze(true|false) to
-// keep drawing the same state as time goes on (the indicator's blink is a function of time).
+// drawing now, the frame it drew last, `onDraw` (a function called right after every picture drawn,
+// with { sample, now, frame }: the interpolation drawn, its clock and the frame) and draw(sample,
+// nowMs), which draws a sample at once at the clock given (the indicator's blink is a function of
+// that clock). From `onDraw` a test reads the picture in the very task that drew it, on the frame
+// where what it checks holds, however slowly the machine runs. Nothing is exposed without the flag.
 
 import { jitter } from "/web/common/backoff.js";
 import { FrameBuffer } from "/web/common/road.js";
@@ -76,8 +78,7 @@ class DriveSession {
     this._build(title);
     this.view = new SwitchableView(this.canvas, null, VIEW_LABELS);
     this.lastFrame = null;
-    this.held = false;
-    this.frozen = null; // test hook: the sample drawn over and over
+    this.onDrawn = null; // test hook only (debug=view): called after every picture drawn
     if (new URLSearchParams(location.search).get("debug") === "view") {
       const session = this;
       window.__driveDebug = {
@@ -85,8 +86,10 @@ class DriveSession {
         get view() { return session.view.view; },
         get viewKind() { return session.view.kind; },
         get frame() { return session.lastFrame; },
-        hold(on) { session.held = !!on; },
-        freeze(on) { session.frozen = on ? session.buffer.sample(performance.now()) : null; },
+        get over() { return session.over || session.destroyed; },
+        get onDraw() { return session.onDrawn; },
+        set onDraw(fn) { session.onDrawn = typeof fn === "function" ? fn : null; },
+        draw(sample, nowMs) { return session.view.draw(sample.frameA, sample.frameB, sample.alpha, { nowMs }); },
       };
     }
     this.buffer = new FrameBuffer(0.2);
@@ -204,11 +207,11 @@ class DriveSession {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
     this.raf = requestAnimationFrame(this._render);
     this.meter.frame(now);
-    if (this.held) return;
-    const { frameA, frameB, alpha } = this.frozen ?? this.buffer.sample(now);
-    const frame = this.view.draw(frameA, frameB, alpha, { nowMs: now });
+    const sample = this.buffer.sample(now);
+    const frame = this.view.draw(sample.frameA, sample.frameB, sample.alpha, { nowMs: now });
     this.lastFrame = frame;
     this._updateHud(frame);
+    if (this.onDrawn) this.onDrawn({ sample, now, frame });
   };
 
   _updateHud(frame) {
