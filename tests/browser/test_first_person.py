@@ -5,7 +5,6 @@ and its indicator blinking. A browser without WebGL is told so before the consen
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
