@@ -10,8 +10,10 @@ car is `human`), runs the driver model on every new frame and sends a `keys` mes
 held set changes (accelerate -> up, decelerate -> down, left -> left, right -> right, stay -> none),
 re-sending the held keys after every `hello` as the page does. `trial_end` and close 1000 end the
 drive; the bot then fetches the state and answers the questions with the response model
-(server/bots/response.py) from the frames it saw. An unexpected close or a silent socket (5 s; no
-limit while `paused`) is retried with the page's back-off (0.5, 1, 2, 4, 5 s), and so are HTTP
+(server/bots/response.py) from the frames it saw. Like the page it pings after every `hello` and
+every 2 s (the server answers `pong` at once), so a socket is silent only when it is dead, not while a
+loaded server stores the end of a trial (no frames then, for seconds). An unexpected close or a silent
+socket (5 s; no limit while `paused`) is retried with the page's back-off (0.5, 1, 2, 4, 5 s), and so are HTTP
 network errors and 5xx replies; a bot gives up after 12 failures in a row, where a person would keep
 trying. Close 4000 (replaced by another connection) and 4404 (unknown participant) stop it.
 
@@ -55,6 +57,8 @@ HTTP_RETRY_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 5.0)
 REQUEST_TIMEOUT_S = 15.0
 CONNECT_TIMEOUT_S = 8.0  # no hello this long after opening: try again
 SILENCE_TIMEOUT_S = 5.0  # no message this long on an open socket (not paused): treat it as dead
+PING_EVERY_S = 2.0  # the page's ping (web/participant/measure.js, PING_EVERY_MS): the server answers `pong`
+# at once, so a live server is never silent for SILENCE_TIMEOUT_S, even while it stores a trial's end
 def jitter(delay_s: float) -> float:
     """A retry delay drawn from [d/2, 3d/2) (web/common/backoff.js): bots that lost the same server
     come back spread out, not in lockstep. Not from the bot's seeded generator: the timing of a retry
@@ -186,6 +190,7 @@ class SessionBot:
         self._drivers: dict[tuple, HumanDriver] = {}
         self._held = dict.fromkeys(KEY_NAMES, False)
         self._seq = 0
+        self._ping_id = 0
         self._trials: dict[int, TrialLog] = {}
         self._tracks: dict[int, tuple[dict, list[TrackPoint]]] = {}
 
@@ -352,6 +357,16 @@ class SessionBot:
         if self._drive is not None:
             self._drive.log.keys_sent += 1
 
+    async def _ping(self, ws) -> None:
+        """Ping now and every PING_EVERY_S until the connection ends, as the page does after a hello."""
+        try:
+            while True:
+                self._ping_id = self._ping_id % (2**31 - 1) + 1  # the id is an int32
+                await ws.send(json.dumps({"type": "ping", "id": self._ping_id}))
+                await asyncio.sleep(PING_EVERY_S)
+        except (websockets.ConnectionClosed, OSError):
+            return  # the connection's loop sees the close
+
     async def _drive_trial(self, state: dict) -> None:
         failures = 0
         while True:
@@ -374,6 +389,7 @@ class SessionBot:
         except (OSError, TimeoutError, websockets.InvalidHandshake) as exc:
             return f"connect failed: {type(exc).__name__}"
         ended = False
+        pinger: asyncio.Task | None = None
         try:
             async with ws:
                 timeout, hello_seen = CONNECT_TIMEOUT_S, False
@@ -384,6 +400,9 @@ class SessionBot:
                     if kind == "hello":
                         hello_seen = True
                         self._on_hello(msg)
+                        if pinger is not None:
+                            pinger.cancel()
+                        pinger = asyncio.create_task(self._ping(ws))
                         await self._send_keys(ws, self._held)  # the server may hold keys from before a drop
                     elif kind == "frame" and hello_seen:
                         held = self._on_frame(msg)
@@ -404,6 +423,9 @@ class SessionBot:
         except websockets.ConnectionClosed:
             code = ws.close_code
             if ended or code == CLOSE_TRIAL_OVER:
+                if not ended and self._drive is not None:  # the trial's outcome stays unknown
+                    self._log(f"trial {self._drive.log.index}: closed {code} {ws.close_reason or ''} without "
+                              f"trial_end after {self._drive.log.frames} frames")
                 return "over"
             if code in (CLOSE_NOT_DRIVING, CLOSE_FINISHED, CLOSE_WITHDRAWN):
                 if code == CLOSE_WITHDRAWN and self._drive is not None and self._drive.log.outcome is None:
@@ -415,6 +437,8 @@ class SessionBot:
                 raise BotError("the server does not know this participant") from None
             return f"closed {code} {ws.close_reason or ''}".strip()
         finally:
+            if pinger is not None:
+                pinger.cancel()
             if ended:  # the next trial starts with no key held
                 self._held = dict.fromkeys(KEY_NAMES, False)
         return "over" if ended else "closed"

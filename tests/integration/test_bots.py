@@ -53,11 +53,14 @@ def test_three_bots_complete_whole_sessions_at_once(tmp_path):
         cli = subprocess.Popen([sys.executable, "-m", "server", "bot", "--url", srv.base + srv.study_link,
                                 "--human", "gap", "--seed", "5", "--quiet"], cwd=REPO, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
+        lines: list[str] = []  # what the bots say (a retry, a lost connection): shown when a check fails
         results = asyncio.run(run_bots(srv.base, [HumanSpec("collaborative"), HumanSpec("selfish", {"noise": 0.05})],
-                                       study_link=srv.study_link.rsplit("/", 1)[1], seed=11))
+                                       study_link=srv.study_link.rsplit("/", 1)[1], seed=11, log=lines.append))
+        print("\n".join(lines))
         out, err = cli.communicate(timeout=240)
         elapsed = time.monotonic() - started
         assert cli.returncode == 0, err
+        print(err)
         cli_result = json.loads(out.strip().splitlines()[-1])
         print(f"\n3 bots x {n} trials took {elapsed:.0f} s")
 
