@@ -351,9 +351,17 @@ class SessionBot:
         return keys_for(d.driver.act(obs).action)
 
     async def _send_keys(self, ws, held: dict[str, bool]) -> None:
+        """Send the held keys. On a connection the server has closed already this sends nothing and
+        returns: the messages the server sent before its close (the last frames, `trial_end`) may still
+        wait to be read, and the receiving loop reads them before it sees the close. (A bot that lags
+        behind its frames on a loaded machine decides keys on frame k after the server has sent
+        `trial_end` and closed; raising here lost that `trial_end` and the trial's outcome.)"""
         self._held = dict(held)
         self._seq += 1
-        await ws.send(json.dumps({"type": "keys", **self._held, "seq": self._seq}))
+        try:
+            await ws.send(json.dumps({"type": "keys", **self._held, "seq": self._seq}))
+        except websockets.ConnectionClosed:
+            return
         if self._drive is not None:
             self._drive.log.keys_sent += 1
 

@@ -161,3 +161,38 @@ def test_a_bot_reconnects_after_a_dropped_connection_and_the_trial_goes_on(tmp_p
         report = replay(load_stored(db, trial.id))
         assert report.identical and report.ticks_compared == len(ticks), report.text()
         db.dispose()
+
+
+class _LaggingBot(SessionBot):
+    """Decides its keys late, as a bot on a loaded machine does: by the time it sends them the server
+    has sent the drive's last frames, `trial_end`, and closed."""
+
+    async def _send_keys(self, ws, held):
+        await asyncio.sleep(0.5)
+        await super()._send_keys(ws, held)
+
+
+def test_a_lagging_bot_still_reads_the_trial_end_sent_before_the_close():
+    import websockets
+
+    hello = {"type": "hello", "trial_index": 1, "practice": False, "resumed": False, "tick_s": 0.2,
+             "road": {"lanes": 2, "lane_width_m": 3.5, "length_m": 100.0}, "car": {"length_m": 5.0, "width_m": 1.8},
+             "human": {"goal_lane": 1}, "robot": {"goal_lane": 0}}
+    frames = [{"type": "frame", "tick": k, "t": 0.2 * k, "human": {"y": 2.0 * k, "x": 1.75, "v": 10.0},
+               "robot": {"y": 2.0 * k, "x": 5.25, "v": 10.0}} for k in range(3)]
+
+    async def serve(conn):  # the server's end of a drive: frames, trial_end and close 1000 at once
+        for msg in [hello, *frames, {"type": "trial_end", "outcome": "completed", "next_step": "questions"}]:
+            await conn.send(json.dumps(msg))
+        await conn.close(1000, "trial over")
+
+    async def main():
+        async with websockets.serve(serve, "127.0.0.1", 0) as server:
+            port = server.sockets[0].getsockname()[1]
+            bot = _LaggingBot(f"http://127.0.0.1:{port}", human=HumanSpec("collaborative"), token="t")
+            return bot, await bot._connection()
+
+    bot, result = asyncio.run(main())
+    assert result == "over"
+    log = bot._trials[1]
+    assert log.outcome == "completed" and log.frames == len(frames)  # every frame read, and the end
