@@ -30,8 +30,8 @@ def _rgb(colour: str) -> np.ndarray:
 
 def _first_person_protocol():
     """Two drives in the first-person view (no practice; a 3 s countdown, in which the test holds its key
-    down; a 400 m road, so that a drive is still running, and its picture drawn, while a slow machine
-    looks at the indicator: a drive that has ended draws no more; a 60 s time cap), the cars starting
+    down; a 400 m road, long enough for the robot to get ahead or behind and signal before the drive
+    ends; a 60 s time cap), the cars starting
     side by side, the participant's at 15 m/s and the robot's at 12: one with a selfish robot
     (alpha 1), which does not hold back when the participant brakes, one with a considerate robot (alpha
     0.2), which lets a participant who speeds up pass (balanced: one of each, in either order)."""
