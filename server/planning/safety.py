@@ -257,21 +257,23 @@ def contact_steps(model: TaskModel, human: CarState, human_action: Action, robot
                   road_length_m: float = float("inf")) -> np.ndarray:
     """Per robot action held (turns stop at the road's edge), the first simulation step at which the
     footprints touch while the human holds `human_action` (`steps + 1`: they stay apart; a car that
-    has passed the road's end has left it and touches nothing)."""
-    acts = np.arange(N_ACTIONS)
-    hy, hx, hv = (np.full(N_ACTIONS, c, dtype=float) for c in human)
-    ry, rx, rv = (np.full(N_ACTIONS, c, dtype=float) for c in robot)
-    h_act = np.full(N_ACTIONS, int(human_action))
+    has passed the road's end has left it and touches nothing). Scalar steps: for one human path and
+    five robot paths of a few steps they are several times faster than numpy's."""
+    path, h = [], human
+    for _ in range(steps):
+        h = model.step(h, human_action if model.is_allowed(h, human_action) else Action.STAY)
+        path.append(h)
+    L, W = model.car_length + MARGIN_M, model.car_width + MARGIN_M
     first = np.full(N_ACTIONS, steps + 1)
-    gone = np.zeros(N_ACTIONS, dtype=bool)
-    for k in range(1, steps + 1):
-        h_now = np.where(_allowed_here(model, hx, h_act), h_act, Action.STAY)
-        r_now = np.where(_allowed_here(model, rx, acts), acts, Action.STAY)
-        hy, hx, hv = model.step_arrays(hy, hx, hv, h_now)
-        ry, rx, rv = model.step_arrays(ry, rx, rv, r_now)
-        hit = (np.abs(hy - ry) < model.car_length + MARGIN_M) & (np.abs(hx - rx) < model.car_width + MARGIN_M)
-        gone |= (hy >= road_length_m) | (ry >= road_length_m)
-        first = np.where(hit & ~gone & (first > steps), k, first)
+    for a in Action:
+        r = robot
+        for k, h in enumerate(path, start=1):
+            r = model.step(r, a if model.is_allowed(r, a) else Action.STAY)
+            if h.y >= road_length_m or r.y >= road_length_m:
+                break
+            if abs(h.y - r.y) < L and abs(h.x - r.x) < W:
+                first[a] = k
+                break
     return first
 
 
