@@ -223,6 +223,21 @@ class Schedule(_Strict):
 VIEWS = ("top-down", "first-person")
 
 
+class FirstPerson(_Strict):
+    """What the driver's seat shows (web/common/firstperson.js): a windscreen, and either side windows
+    beside it (a three-screen driving simulator's layout) or a glance over the shoulder on a key, or
+    both, so that a car alongside (every drive starts side by side) can be seen."""
+
+    windscreen_fov_deg: float = Field(
+        70.0, ge=40.0, le=120.0, description="horizontal field of view of the windscreen picture [deg]")
+    side_windows: bool = Field(
+        True, description="draw the left and right side windows beside the windscreen (each covering the "
+        "directions from the windscreen's edge to behind abeam)")
+    glance: bool = Field(
+        True, description="holding A (D) turns the driver's head over the left (right) shoulder; the "
+        "glances are counted in the trial's client measurements")
+
+
 class View(_Strict):
     """How the participant sees the road: the top-down canvas (the paper) or the first-person WebGL view
     from the driver's seat (web/common/firstperson.js). Fixed for the study, or a factor of the design."""
@@ -233,6 +248,10 @@ class View(_Strict):
         "balanced within the participant alongside the conditions")
     views: list[Literal["top-down", "first-person"]] = Field(
         default=["top-down"], min_length=1, description="the view(s) of the study")
+    first_person: FirstPerson = FirstPerson()
+    sound: bool = Field(
+        False, description="engine sound (pitch from the participant's speed) and the indicator's tick, "
+        "through the Web Audio API, in every view")
 
     @model_validator(mode="after")
     def _views(self) -> View:

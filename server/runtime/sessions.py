@@ -80,6 +80,7 @@ class LiveTrial:
             "human": {"colour": p.start.human_colour, "goal_lane": s.human_goal},
             "robot": {"colour": s.robot_colour, "goal_lane": s.robot_goal},
             "tick_s": p.dynamics.dt_s, "view": s.view,
+            "view_options": {**p.view.first_person.model_dump(), "sound": p.view.sound},
         }
 
     def spectators_only(self) -> dict | None:

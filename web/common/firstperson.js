@@ -423,10 +423,14 @@ export class FirstPersonView {
     return seat;
   }
 
-  draw(frameA, frameB, alpha, opts = {}) {
+  /**
+   * Put the cars, their lamps and the cameras where the state interpolated between two frames has them,
+   * without drawing: { frame, seat } (seat: { x, y, heading, name } of the car whose seat the camera is
+   * in). draw() calls it; a view that draws the scene itself (web/common/vr.js) calls it too.
+   */
+  prepare(frameA, frameB, alpha, opts = {}) {
     const nowMs = opts.nowMs ?? performance.now();
     const frame = interpolateFrame(frameA, frameB, alpha);
-    const { w, h } = this.resize();
     this._smoothHeadings(frame, nowMs);
     const seat = this._placeCameras(frame, opts.follow);
     const lit = indicatorLit(nowMs);
@@ -444,6 +448,12 @@ export class FirstPersonView {
         for (const lamp of mesh.userData.lamps[side]) lamp.material.color.set(on ? INDICATOR_COLOUR : COLOURS.indicatorOff);
       }
     }
+    return { frame, seat };
+  }
+
+  draw(frameA, frameB, alpha, opts = {}) {
+    const { w, h } = this.resize();
+    const { frame, seat } = this.prepare(frameA, frameB, alpha, opts);
     const rects = this._rects(w, h);
     this.rects = rects;
     const r = this.renderer;
