@@ -220,7 +220,7 @@ class Schedule(_Strict):
     practice_condition: Condition = Condition(road_length_m=200.0, alpha=0.6)
 
 
-VIEWS = ("top-down", "first-person")
+VIEWS = ("top-down", "first-person", "vr")
 
 
 class FirstPerson(_Strict):
@@ -246,7 +246,7 @@ class View(_Strict):
         "fixed", description="fixed: every trial in views[0]; between: each participant drives all trials in one "
         "view, balanced over participants in join order; within: each participant drives every view, "
         "balanced within the participant alongside the conditions")
-    views: list[Literal["top-down", "first-person"]] = Field(
+    views: list[Literal["top-down", "first-person", "vr"]] = Field(
         default=["top-down"], min_length=1, description="the view(s) of the study")
     first_person: FirstPerson = FirstPerson()
     sound: bool = Field(

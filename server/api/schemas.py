@@ -84,6 +84,8 @@ class ClientMeasurementsIn(_In):
     blur_s: float = Field(ge=0, le=86400)
     hidden_s: float = Field(ge=0, le=86400)
     focus_events: list[FocusEventIn] = Field(default_factory=list, max_length=200)
+    glances: int | None = Field(default=None, ge=0, le=100_000)  # looks over the shoulder (glance keys)
+    glance_s: float | None = Field(default=None, ge=0, le=86400)  # [s] spent looking over the shoulder
 
 
 class ClientStoredOut(BaseModel):
@@ -127,8 +129,8 @@ class ParticipantState(BaseModel):
     practice: bool
     analysed_done: int
     analysed_total: int
-    views: list[Literal["top-down", "first-person"]] = ["top-down"]
-    view: Literal["top-down", "first-person"] | None = None
+    views: list[Literal["top-down", "first-person", "vr"]] = ["top-down"]
+    view: Literal["top-down", "first-person", "vr"] | None = None
     text_html: str | None = None
     questions: list[QuestionOut] | None = None
     demographics: DemographicsOptions | None = None
@@ -197,7 +199,7 @@ class HelloMsg(BaseModel):
     human: AgentInfo
     robot: AgentInfo
     tick_s: float
-    view: Literal["top-down", "first-person"]
+    view: Literal["top-down", "first-person", "vr"]
 
 
 class CarFrame(BaseModel):

@@ -172,8 +172,8 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "(merge-study replay; empty: stored before it was recorded)"),
         _c("planner_budget_s", "float", "s", "paper mode's time budget per planner call as it ran (empty: exact "
            "mode, which has none)"),
-        _c("view", "string", "", "the view the participant drove in: top-down (the paper's) or first-person (from "
-           "the driver's seat); drawn by the schedule from the protocol's [view]"),
+        _c("view", "string", "", "the view the participant drove in: top-down (the paper's), first-person (from "
+           "the driver's seat on a screen) or vr (the same seat in an immersive WebXR headset); drawn by the schedule from the protocol's [view]"),
         _c("outcome", "string", "", "completed (both cars left the road), collision, timeout (time cap reached) "
            "or aborted (the participant left or the server stopped); empty: never ended"),
         _c("collision", "boolean", "", "the cars' footprints overlapped (the trial then ended; a failure for both "
@@ -226,6 +226,9 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("hidden_s", "float", "s", "time the page was hidden (another tab, minimised) during the drive"),
         _c("focus_events", "string", "", "JSON list of the focus and visibility events, "
            "[{\"kind\": blur|focus|hidden|visible, \"t_s\": seconds from the drive's page opening}], at most 200"),
+        _c("glances", "integer", "", "looks over the shoulder (first-person and VR drives with the protocol's "
+           "glance keys, A and D); empty for other drives"),
+        _c("glance_s", "float", "s", "time spent looking over the shoulder; empty for other drives"),
     ),
     "responses": (
         _STUDY, _PID,

@@ -332,6 +332,8 @@ class ClientMeasurement(Base):
     blur_s: Mapped[float] = mapped_column(Double)  # [s] out of focus during the drive
     hidden_s: Mapped[float] = mapped_column(Double)  # [s] the page hidden during the drive
     focus_events: Mapped[str] = mapped_column(Text, default="[]")  # JSON [{"kind", "t_s"}], at most 200
+    glances: Mapped[int | None] = mapped_column(Integer)  # looks over the shoulder (first-person glance keys)
+    glance_s: Mapped[float | None] = mapped_column(Double)  # [s] spent looking over the shoulder
 
 
 class Deletion(Base):
