@@ -173,7 +173,8 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("planner_budget_s", "float", "s", "paper mode's time budget per planner call as it ran (empty: exact "
            "mode, which has none)"),
         _c("view", "string", "", "the view the participant drove in: top-down (the paper's), first-person (from "
-           "the driver's seat on a screen) or vr (the same seat in an immersive WebXR headset); drawn by the schedule from the protocol's [view]"),
+           "the driver's seat on a screen) or vr (the same seat in an immersive WebXR "
+           "headset); drawn by the schedule from the protocol's [view]"),
         _c("outcome", "string", "", "completed (both cars left the road), collision, timeout (time cap reached) "
            "or aborted (the participant left or the server stopped); empty: never ended"),
         _c("collision", "boolean", "", "the cars' footprints overlapped (the trial then ended; a failure for both "
