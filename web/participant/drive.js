@@ -26,8 +26,15 @@ const COUNTDOWN_FALLBACK_MS = 1600;
 const GO_MS = 700;
 const VIEW_LABELS = {
   "top-down": "Top-down view of the road: your white car and the other car",
-  "first-person": "View from the driver's seat of your car: the road ahead, the other car, three mirrors and the speedometer",
+  "first-person": "View from the driver's seat of your car: the road ahead through the windscreen and the side "
+    + "windows, the other car, three mirrors and the speedometer",
 };
+// the view named on screen at every drive (below the road, where it covers nothing)
+const VIEW_NAMES = {
+  "top-down": "View: from above the road",
+  "first-person": "View: from the driver's seat",
+};
+const GLANCE_KEYS = { KeyA: "left", KeyD: "right" }; // by position on the keyboard, whatever its layout
 
 // What ended the drive, in words true for every way it can end: nothing here says whether anyone
 // reached their lane ("completed" only means both cars have passed the end of the road).
@@ -111,17 +118,26 @@ class DriveSession {
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Distance to the end of the road: "), this.distanceEl),
       h("p", { class: "hud-row" }, h("span", { class: "hud-label" }, "Speed: "), this.speedEl),
     );
+    this.hudEl = hud;
     this.canvas = h("canvas", { id: "road", role: "img" });
     this.countdownEl = h("div", { class: "countdown", id: "countdown", "aria-live": "assertive", hidden: true });
     this.bannerEl = h("div", { class: "banner", id: "banner", role: "status", "aria-live": "polite", hidden: true });
     this.messageEl = h("div", { class: "drive-message", id: "drive-message", "aria-live": "polite", hidden: true });
     this.stageEl = h("div", { class: "stage" }, this.canvas, hud, this.bannerEl, this.countdownEl, this.messageEl);
+    this.viewNameEl = h("span", { class: "hint-item hint-view", id: "drive-view-name" });
+    this.glanceHintEl = h(
+      "span",
+      { class: "hint-item", id: "drive-glance-hint", hidden: true },
+      h("kbd", {}, "A"), " ", h("kbd", {}, "D"), " look over your shoulder",
+    );
     const hint = h(
       "p",
       { class: "hint", id: "drive-hint" },
+      this.viewNameEl,
       h("span", { class: "hint-item" }, h("kbd", {}, "↑"), " faster"),
       h("span", { class: "hint-item" }, h("kbd", {}, "↓"), " slower"),
       h("span", { class: "hint-item" }, h("kbd", {}, "←"), " ", h("kbd", {}, "→"), " change lane"),
+      this.glanceHintEl,
     );
     this.el = h("section", { class: "drive", "aria-labelledby": "drive-title" }, this.titleEl, this.stageEl, hint);
     this._showMessage("Connecting to the drive…", "quiet");
@@ -138,6 +154,60 @@ class DriveSession {
         "It needs WebGL (3D graphics). Please contact the experimenter.");
     }
     this.canvas = this.view.canvas;
+    this._viewShown(this.view.kind, hello);
+  }
+
+  /** Name the view on screen, offer the glance keys where the view has them, and lay the overlays out
+   * for it: in the first-person view they go in the zones the view leaves free of mirrors. */
+  _viewShown(kind, hello) {
+    const fp = kind !== "top-down";
+    this.viewNameEl.textContent = VIEW_NAMES[kind] ?? VIEW_NAMES["first-person"];
+    this.glanceOn = fp && (hello?.view_options?.glance ?? true);
+    this.glanceHintEl.hidden = !this.glanceOn;
+    if (this.glanceOn) this.meter.glancesOn();
+    this.stageEl.classList.toggle("stage-fp", fp);
+    this.overlayKey = null;
+    if (!fp) for (const el of this._overlays()) el.removeAttribute("style");
+  }
+
+  _overlays() {
+    return [this.hudEl, this.countdownEl, this.bannerEl, this.messageEl];
+  }
+
+  /**
+   * First-person: put each overlay in its zone (web/common/firstperson.js, pictureLayout), wrapped to
+   * the zone's width and scaled down until it fits, so that no window size lets one cover a mirror or
+   * the speedometer. Done again only when the picture's size or an overlay's text changed.
+   */
+  _layoutOverlays() {
+    const zones = this.view.kind !== "top-down" ? this.view.view?.zones : null;
+    if (!zones) return;
+    const size = this.view.view._size;
+    const key = `${size?.w}x${size?.h}|${this.hudEl.textContent}|${this.countdownEl.textContent}|`
+      + `${this.countdownEl.hidden}|${this.bannerEl.textContent}|${this.bannerEl.hidden}|${this.messageEl.textContent}|${this.messageEl.hidden}`;
+    if (key === this.overlayKey) return;
+    this.overlayKey = key;
+    // the countdown pops in at 1.25 times its size (style.css, @keyframes pop)
+    const place = [
+      [this.hudEl, zones.hud, "bottom-left", 1],
+      [this.bannerEl, zones.banner, "centre", 1],
+      [this.countdownEl, zones.centre, "centre", 1.25],
+      [this.messageEl, zones.centre, "centre", 1],
+    ];
+    for (const [el, zone, align, grow] of place) {
+      if (el.hidden) continue;
+      el.style.maxWidth = `${Math.max(1, zone.w)}px`;
+      el.style.scale = "1";
+      const w = el.offsetWidth;
+      const hgt = el.offsetHeight;
+      const k = Math.min(1, zone.w / (w * grow), zone.h / (hgt * grow));
+      // scaled about its centre (transform-origin: center): the centre goes where the box must be
+      const cx = align === "centre" ? zone.x + zone.w / 2 : zone.x + (k * w) / 2;
+      const cy = align === "centre" ? zone.y + zone.h / 2 : zone.y + zone.h - (k * hgt) / 2;
+      el.style.left = `${cx - w / 2}px`;
+      el.style.top = `${cy - hgt / 2}px`;
+      el.style.scale = String(k);
+    }
   }
 
   _showBanner(text, kind = "warn") {
@@ -211,6 +281,7 @@ class DriveSession {
     const frame = this.view.draw(sample.frameA, sample.frameB, sample.alpha, { nowMs: now });
     this.lastFrame = frame;
     this._updateHud(frame);
+    this._layoutOverlays();
     if (this.onDrawn) this.onDrawn({ sample, now, frame });
   };
 
@@ -230,6 +301,7 @@ class DriveSession {
 
   _bindInput() {
     this.onKeyDown = (e) => {
+      if (this._glanceKey(e, true)) return;
       const key = arrowOf(e);
       if (!key || e.altKey || e.ctrlKey || e.metaKey) return;
       e.preventDefault(); // the page must not scroll
@@ -237,14 +309,21 @@ class DriveSession {
       this.keys.set(key, true); // a held key's repeats change nothing and send nothing
     };
     this.onKeyUp = (e) => {
+      if (this._glanceKey(e, false)) return;
       const key = arrowOf(e);
       if (!key) return;
       e.preventDefault();
       this.keys.set(key, false);
     };
-    this.onBlur = () => this.keys.releaseAll();
+    this.onBlur = () => {
+      this.keys.releaseAll();
+      this._endGlances();
+    };
     this.onVisibility = () => {
-      if (document.visibilityState === "hidden") this.keys.releaseAll();
+      if (document.visibilityState === "hidden") {
+        this.keys.releaseAll();
+        this._endGlances();
+      }
     };
     this.onOnline = () => {
       if (this.timers.reconnect != null && !this.ws) {
@@ -258,6 +337,24 @@ class DriveSession {
     window.addEventListener("blur", this.onBlur);
     document.addEventListener("visibilitychange", this.onVisibility);
     window.addEventListener("online", this.onOnline);
+  }
+
+  /** A glance key (A, D) held or let go: the head turns over that shoulder (first-person only). */
+  _glanceKey(e, down) {
+    const side = GLANCE_KEYS[e.code];
+    if (!side || !this.glanceOn || e.altKey || e.ctrlKey || e.metaKey) return false;
+    e.preventDefault();
+    if (e.repeat) return true;
+    this.glancing = { ...(this.glancing ?? {}), [side]: down };
+    this.view.view?.setGlance?.(side, down);
+    this.meter.glance(Object.values(this.glancing).some(Boolean));
+    return true;
+  }
+
+  _endGlances() {
+    for (const side of Object.keys(this.glancing ?? {})) this.view.view?.setGlance?.(side, false);
+    this.glancing = {};
+    this.meter.glance(false);
   }
 
   _send(message) {
@@ -492,6 +589,7 @@ class DriveSession {
     this.over = true;
     this.hello = null; // nothing more is sent on this socket
     clearInterval(this.pingTimer);
+    this._endGlances();
     this.meter.send(this.token, this.trialIndex);
     clearTimeout(this.timers.watchdog);
     this.keys.destroy();

@@ -1,7 +1,8 @@
 // The page's own measurements of one drive (docs/protocol.md, "Client measurements"): the device
 // (user agent, viewport, pixel ratio, time zone, keyboard or touch), the frame rate the page drew,
 // the round trip to the server (ping/pong over the driving socket) and when the window lost focus or
-// was hidden. Sent once, at the drive's end, to POST /api/p/{token}/trials/{index}/client.
+// was hidden, and, in a first-person drive with the glance keys, the looks over the shoulder. Sent once,
+// at the drive's end, to POST /api/p/{token}/trials/{index}/client.
 
 const GAP_MS = 100; // a frame interval longer than this is a gap (the page stalled)
 const MAX_INTERVALS = 100000;
@@ -37,6 +38,9 @@ export class ClientMeter {
     this.blurCount = 0;
     this.blurMs = 0;
     this.hiddenMs = 0;
+    this.glances = null; // null: this drive has no glance keys; else the count of looks over a shoulder
+    this.glanceMs = 0;
+    this.glanceSince = null;
     this.blurSince = null; // only what happens during the drive counts (headless windows never focus)
     this.hiddenSince = null;
     this.onBlur = () => {
@@ -77,6 +81,24 @@ export class ClientMeter {
 
   key() {
     this.keyboardUsed = true;
+  }
+
+  /** This drive has glance keys: its glances are counted (0 if none). */
+  glancesOn() {
+    if (this.glances == null) this.glances = 0;
+  }
+
+  /** The driver's head turned over a shoulder (looking = true) or back to the road. */
+  glance(looking) {
+    if (this.glances == null) return;
+    const now = performance.now();
+    if (looking && this.glanceSince == null) {
+      this.glances += 1;
+      this.glanceSince = now;
+    } else if (!looking && this.glanceSince != null) {
+      this.glanceMs += now - this.glanceSince;
+      this.glanceSince = null;
+    }
   }
 
   /** The next ping message to send over the driving socket. */
@@ -123,6 +145,9 @@ export class ClientMeter {
       blur_s: round(blurMs / 1000),
       hidden_s: round(hiddenMs / 1000),
       focus_events: this.events,
+      glances: this.glances,
+      glance_s: this.glances == null ? null
+        : round((this.glanceMs + (this.glanceSince != null ? now - this.glanceSince : 0)) / 1000),
     };
   }
 
