@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from server.db import queries
+from server.db.models import ClientMeasurement
 from tests.browser.pages import join_and_answer_demographics
 from tests.integration.live_server import live_server, quick_protocol
 
@@ -258,4 +259,155 @@ def test_a_browser_without_webgl_is_told_before_consent(browser, server):
     page.wait_for_selector("#message-no_webgl", timeout=120_000)
     assert "WebGL" in page.inner_text("#message-no_webgl")
     assert page.locator("#consent-agree").count() == 0
+    page.close()
+
+
+# Armed at the start of a drive: on every picture drawn it records
+#  - start: on the first picture with both cars, points along the robot's flank facing the participant
+#    (a quarter length before and behind its centre, and the centre, at mid-height of its body) in the
+#    windscreen or a side window, clear of the mirrors, with the pixels there;
+#  - overlaps: any overlay the page shows (distance panel, countdown, banner, message) whose box on
+#    screen meets a mirror or the speedometer, with the window size; `sizes` the sizes checked, and at
+#    each the overlays that were shown;
+#  - finish: the largest share of the windscreen the finish gantry covered (every 4th picture from
+#    40 m before the end on, and while the camera coasts past it);
+#  - glance: the largest head turn seen [deg].
+DRIVE_WATCH = """async ([halfWidth]) => {
+    const d = window.__driveDebug;
+    const w = { start: null, overlaps: [], sizes: {}, finish: 0, coasted: false, glance: 0, n: 0, error: null };
+    window.__fpDrive = w;
+    const crop = (p) => {
+        const c = d.view.canvas;
+        const sx = c.width / c.clientWidth, sy = c.height / c.clientHeight;
+        const box = document.createElement("canvas");
+        box.width = box.height = 3;
+        const ctx = box.getContext("2d", { willReadFrequently: true });
+        ctx.drawImage(c, Math.round(p.x * sx) - 1, Math.round(p.y * sy) - 1, 3, 3, 0, 0, 3, 3);
+        return Array.from(ctx.getImageData(0, 0, 3, 3).data);
+    };
+    const meets = (a, b) => a.x < b.x + b.w && b.x < a.x + a.w && a.y < b.y + b.h && b.y < a.y + a.h;
+    d.onDraw = ({ frame: f }) => {
+        try {
+            const v = d.view;
+            if (!v || !v.rects || !f) return;
+            w.n += 1;
+            const mirrors = ["rear", "left", "right"];
+            if (!w.start && f.robot && f.human) {
+                const fx = f.robot.x + (f.robot.x > f.human.x ? -halfWidth : halfWidth);
+                const spots = [];
+                for (const k of [-1.25, 0, 1.25]) {
+                    for (const where of ["leftWindow", "rightWindow", "main"]) {
+                        const p = v.project(fx, f.robot.y + k, 0.65, where), r = v.rects[where];
+                        const out = !p || !r || p.x < r.x + 4 || p.x > r.x + r.w - 4
+                            || p.y < r.y + 4 || p.y > r.y + r.h - 4;
+                        if (out || mirrors.some((m) => meets({ x: p.x - 4, y: p.y - 4, w: 8, h: 8 }, v.rects[m]))) {
+                            continue;
+                        }
+                        spots.push({ where, k, px: crop(p) });
+                        break;
+                    }
+                }
+                w.start = { human: f.human, robot: f.robot, tick: f.tick, spots };
+            }
+            const canvasBox = v.canvas.getBoundingClientRect();
+            const covered = mirrors.map((m) => [m, v.rects[m]]).concat([["speedo", v.layout.speedo]]);
+            const shown = [];
+            for (const id of ["hud", "countdown", "banner", "drive-message"]) {
+                const el = document.getElementById(id);
+                if (!el || el.hidden) continue;
+                const b = el.getBoundingClientRect();
+                const box = { x: b.left - canvasBox.left, y: b.top - canvasBox.top, w: b.width, h: b.height };
+                shown.push(id);
+                for (const [name, r] of covered) {
+                    if (meets(box, r)) w.overlaps.push({ id, name, box, r, size: [innerWidth, innerHeight] });
+                }
+            }
+            const key = `${innerWidth}x${innerHeight}`;
+            w.sizes[key] = [...new Set([...(w.sizes[key] || []), ...shown])];
+            w.glance = Math.max(w.glance, Math.abs(v.glanceDeg));
+            const nearEnd = !f.human || f.human.y > v.road.lengthM - 40;
+            if (v.seat && v.seat.coasting) w.coasted = true;
+            if (nearEnd && w.n % 4 === 0) w.finish = Math.max(w.finish, v.finishCoverage("main"));
+        } catch (e) {
+            w.error = String((e && e.stack) || e);
+        }
+    };
+}"""
+
+LONG_TEXT = ("The drive is paused (connection lost). It continues after a countdown. This sentence is long "
+             "on purpose, so that the overlay has to wrap and shrink to fit its zone.")
+
+
+def test_a_first_person_drive_as_a_participant_meets_it(browser, server):
+    """Two first-person drives as a participant drives them: at the start of each the robot alongside
+    is in sight in its colour; at 1280x720, 1920x1080 and 1024x768 (the window resized during the
+    drive) no overlay (distance panel, countdown, a long banner, a long message) covers a mirror or the
+    speedometer; the view is named on screen; holding A turns the head and the glance is stored with
+    the trial's client measurements; the car drives through the finish (the camera coasts on) without
+    the gantry covering more than 30 % of the windscreen."""
+    page = browser.new_page(viewport={"width": 1280, "height": 720})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    join_and_answer_demographics(page, server.base + server.study_link + "?label=fp-drive")
+    page.wait_for_selector("#instructions-start")
+    page.goto(page.url.split("?")[0] + "?debug=view")
+    page.click("#instructions-start")
+    for index in (0, 1):
+        if index:
+            page.click('.answer[data-q="q1"][data-value="2"]')
+            page.click('.answer[data-q="q2"][data-value="2"]')
+            page.click("#answers-submit")
+            page.set_viewport_size({"width": 1280, "height": 720})
+        page.wait_for_selector("canvas#road[data-view=first-person]", state="visible", timeout=120_000)
+        page.wait_for_function("() => !!window.__driveDebug && !!window.__driveDebug.view", timeout=120_000)
+        page.evaluate(DRIVE_WATCH, [0.9])
+        with server.db().session() as s:
+            trial = s.scalars(queries.select(queries.Trial).join(queries.Participant)
+                              .where(queries.Participant.label == "fp-drive", queries.Trial.index == index)).one()
+            colour = trial.robot_colour
+        assert "driver's seat" in page.inner_text("#drive-view-name")
+        assert page.is_visible("#drive-glance-hint")
+        page.wait_for_function("() => window.__fpDrive.start !== null", timeout=120_000)
+        start = page.evaluate("() => window.__fpDrive.start")
+        assert abs(start["robot"]["y"] - start["human"]["y"]) < 5.0, start  # side by side
+        assert any(_share(s["px"], colour, 10) > 0.5 for s in start["spots"]), start
+        if index == 0:
+            for w, h in ((1920, 1080), (1024, 768), (1280, 720)):
+                page.set_viewport_size({"width": w, "height": h})
+                page.evaluate("([t]) => { const o = window.__driveDebug.owner; o._showBanner(t, 'warn');"
+                              " o._showMessage('A message in the middle of the drive', 'normal', t); }", [LONG_TEXT])
+                page.wait_for_function(
+                    "([k]) => { const s = window.__fpDrive.sizes[k] || [];"
+                    " return ['hud', 'banner', 'drive-message'].every((i) => s.includes(i)); }",
+                    arg=[f"{w}x{h}"], timeout=120_000)
+                page.evaluate("() => { const o = window.__driveDebug.owner; o._hideBanner(); o._hideMessage(); }")
+            # a glance over the left shoulder, held until the head has turned
+            page.keyboard.down("a")
+            page.wait_for_function("() => window.__fpDrive.glance > 60", timeout=120_000)
+            page.keyboard.up("a")
+        page.keyboard.down("ArrowUp")
+        try:
+            page.wait_for_selector('.answer[data-q="q1"][data-value="2"]', timeout=180_000)
+        finally:
+            page.keyboard.up("ArrowUp")
+        w = page.evaluate("() => window.__fpDrive")
+        assert w["error"] is None, w["error"]
+        assert w["overlaps"] == [], w["overlaps"][:3]
+        if index == 0:
+            assert all(k in w["sizes"] for k in ("1920x1080", "1024x768", "1280x720")), w["sizes"].keys()
+        print(f"\ndrive {index}: finish covered at most {w['finish']:.1%} of the windscreen; coasted {w['coasted']}")
+        assert w["finish"] <= 0.3, w["finish"]
+        with server.db().session() as s:
+            trial = s.scalars(queries.select(queries.Trial).join(queries.Participant)
+                              .where(queries.Participant.label == "fp-drive", queries.Trial.index == index)).one()
+            if trial.outcome == "completed":
+                assert w["coasted"], "the drive was completed but the camera never passed the end"
+    # the glance of the first drive is in its client measurements (posted when that drive ended, long
+    # before the second one did)
+    with server.db().session() as s:
+        trial = s.scalars(queries.select(queries.Trial).join(queries.Participant)
+                          .where(queries.Participant.label == "fp-drive", queries.Trial.index == 0)).one()
+        row = s.get(ClientMeasurement, trial.id)
+    assert row is not None and row.glances >= 1 and row.glance_s > 0, row
+    assert errors == []
     page.close()

@@ -107,7 +107,8 @@ def _inside(p: dict | None, r: dict, margin: float = 4) -> bool:
 
 
 def _overlap(a: dict, b: dict) -> bool:
-    return a["x"] < b["x"] + b["w"] and b["x"] < a["x"] + a["w"] and a["y"] < b["y"] + b["h"] and b["y"] < a["y"] + a["h"]
+    return (a["x"] < b["x"] + b["w"] and b["x"] < a["x"] + a["w"]
+            and a["y"] < b["y"] + b["h"] and b["y"] < a["y"] + a["h"])
 
 
 # draw a state, then (in the same task: the picture is read before it is shown and cleared) say where,
@@ -208,9 +209,10 @@ def test_no_overlay_zone_covers_a_mirror_or_the_speedometer_at_any_window_size(p
     rng = random.Random(7)
     sizes = SIZES + [(rng.randint(640, 3000), rng.randint(400, 1800)) for _ in range(200)]
     for side_windows in (True, False):
-        layouts = page.evaluate("([sizes, sw]) => sizes.map(([w, h]) => window.fp.pictureLayout(w, h, { sideWindows: sw }))",
-                                [sizes, side_windows])
-        for (w, h), lay in zip(sizes, layouts):
+        layouts = page.evaluate(
+            "([sizes, sw]) => sizes.map(([w, h]) => window.fp.pictureLayout(w, h, { sideWindows: sw }))",
+            [sizes, side_windows])
+        for (w, h), lay in zip(sizes, layouts, strict=True):
             rects, zones = lay["rects"], lay["zones"]
             covered = [rects[m] for m in ("rear", "left", "right", "speedo")]
             for name, z in zones.items():
@@ -241,7 +243,8 @@ def test_the_finish_is_driven_through_and_never_fills_the_picture(page):
         on_road = y < road + 2.5
         human = {"x": 6.0, "y": y, "v": 21.0, "heading": 0.0} if on_road else None
         frame = _frame(human, {"x": 2.0, "y": 20.0, "v": 15.0, "heading": 0.0})
-        page.evaluate("([o, f, t]) => { window.show(o, f, t); }", [{"road": road, "reconfigure": step == 0}, frame, now])
+        page.evaluate("([o, f, t]) => { window.show(o, f, t); }",
+                      [{"road": road, "reconfigure": step == 0}, frame, now])
         m = page.evaluate("() => ({ cover: window.view.finishCoverage('main'), seat: window.view.seat })")
         coverage.append(m["cover"])
         seats.append(m["seat"])
@@ -255,7 +258,7 @@ def test_the_finish_is_driven_through_and_never_fills_the_picture(page):
     assert coasting[0]["y"] > road
     assert coasting[-1]["v"] == 0 and coasting[-1]["y"] > coasting[0]["y"] + 20  # rolled on, then stopped
     ys = [s["y"] for s in coasting]
-    assert all(b >= a for a, b in zip(ys, ys[1:]))
+    assert all(b >= a for a, b in zip(ys, ys[1:], strict=False))
 
 
 def test_a_glance_over_the_shoulder_turns_the_head_and_shows_the_car_beside(page):
