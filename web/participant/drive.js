@@ -12,6 +12,7 @@
 
 import { jitter } from "/web/common/backoff.js";
 import { FrameBuffer } from "/web/common/road.js";
+import { DriveSound } from "/web/common/sound.js"; // the protocol's [view] sound: engine and indicator tick
 import { SwitchableView } from "/web/common/viewswitch.js";
 import { h } from "./dom.js";
 import { KeySender, arrowOf } from "./keys.js";
@@ -78,6 +79,7 @@ class DriveSession {
     this._build(title);
     this.view = new SwitchableView(this.canvas, null, VIEW_LABELS);
     this.lastFrame = null;
+    this.sound = null; // web/common/sound.js, made at the hello when the protocol's [view] sound is on
     this.onDrawn = null; // test hook only (debug=view): called after every picture drawn
     if (new URLSearchParams(location.search).get("debug") === "view") {
       const session = this;
@@ -87,6 +89,7 @@ class DriveSession {
         get viewKind() { return session.view.kind; },
         get frame() { return session.lastFrame; },
         get over() { return session.over || session.destroyed; },
+        get sound() { return session.sound?.state ?? null; }, // null: no sound (no AudioContext made)
         get onDraw() { return session.onDrawn; },
         set onDraw(fn) { session.onDrawn = typeof fn === "function" ? fn : null; },
         draw(sample, nowMs) { return session.view.draw(sample.frameA, sample.frameB, sample.alpha, { nowMs }); },
@@ -210,6 +213,7 @@ class DriveSession {
     const sample = this.buffer.sample(now);
     const frame = this.view.draw(sample.frameA, sample.frameB, sample.alpha, { nowMs: now });
     this.lastFrame = frame;
+    this.sound?.update(frame, now);
     this._updateHud(frame);
     if (this.onDrawn) this.onDrawn({ sample, now, frame });
   };
@@ -365,6 +369,7 @@ class DriveSession {
     this.lost = false;
     this.reconnectAttempt = 0;
     this.trialIndex = hello.trial_index;
+    if (hello.view_options?.sound && !this.sound && !this.over) this.sound = new DriveSound();
     this._useView(hello.view === "first-person" ? "first-person" : "top-down", hello);
     this.buffer = new FrameBuffer(hello.tick_s ?? 0.2);
     this._hideMessage();
@@ -498,6 +503,7 @@ class DriveSession {
     this._hideCountdown();
     this._hideBanner();
     cancelAnimationFrame(this.raf);
+    this.sound?.stop();
     const next = nextStep === "questions" ? "Next: two short questions." : null;
     const why = OUTCOME_TEXT[outcome] ?? null;
     this._showMessage(END_TITLE, "normal", [why, next].filter(Boolean).join(" ") || null);
@@ -511,6 +517,7 @@ class DriveSession {
     cancelAnimationFrame(this.raf);
     clearInterval(this.pingTimer);
     this.meter.destroy();
+    this.sound?.stop();
     this.view.dispose();
     if (window.__driveDebug?.owner === this) delete window.__driveDebug;
     for (const t of Object.values(this.timers)) clearTimeout(t);
