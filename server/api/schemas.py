@@ -265,6 +265,8 @@ class PreviewOut(BaseModel):
     car: CarInfo
     human: AgentInfo
     robot: AgentInfo
+    view_options: dict = Field(default_factory=dict, description="as hello's view_options: the first-person "
+                               "view's settings ([view.first_person]) and [view] sound")
     frame: PreviewFrame
 
 

@@ -303,6 +303,7 @@ def preview(proto: Protocol) -> dict:
         "car": {"length_m": proto.car.length_m, "width_m": proto.car.width_m},
         "human": {"colour": proto.start.human_colour, "goal_lane": robot_lane},
         "robot": {"colour": proto.start.robot_palette[0], "goal_lane": human_lane},
+        "view_options": {**proto.view.first_person.model_dump(), "sound": proto.view.sound},  # as in hello
         "frame": {"type": "frame", "tick": 0, "t": 0.0, "human": car(human_lane), "robot": car(robot_lane),
                   "robot_signal": "right",
                   "distance_to_end_m": proto.schedule.practice_condition.road_length_m},

@@ -94,6 +94,8 @@ def test_a_licence_holder_goes_on_to_the_instructions_with_their_picture(paper):
     assert pv["robot"]["colour"] in protocol.start.robot_palette
     assert pv["human"]["colour"] == protocol.start.human_colour
     assert pv["road"]["lane_width_m"] == protocol.road.lane_width_m
+    # the first-person view's settings and the sound flag, as in hello
+    assert pv["view_options"] == {**protocol.view.first_person.model_dump(), "sound": protocol.view.sound}
     # the other car signals towards its goal lane, which is the participant's lane
     frame = pv["frame"]
     assert frame["robot"]["lane"] == pv["human"]["goal_lane"] and pv["robot"]["goal_lane"] == frame["human"]["lane"]

@@ -5,7 +5,8 @@
 //   ctx.store                   small persistent notes (drafts survive a refresh)
 //   ctx.driveLabel              "the practice drive" / "drive 3" for the current trial
 
-import { RoadView, layoutFor, LANDSCAPE_VIEW, PORTRAIT_VIEW } from "/web/common/road.js";
+import { RoadView, indicatorLit, layoutFor, LANDSCAPE_VIEW, PORTRAIT_VIEW } from "/web/common/road.js";
+import { webglAvailable } from "/web/common/webgl.js";
 import { focusElement, h } from "./dom.js";
 
 /** The server's HTML in a prose block; returns [block, its first heading]. */
@@ -293,10 +294,11 @@ export function demographicsView(state, ctx) {
  * the drive will have in this window (road left to right on a landscape window) and at the drive's
  * scale, the other car's indicator blinking. Returns { el, destroy }.
  */
-function previewFigure(preview) {
+function previewFigure(preview, { named = false } = {}) {
   const canvas = h("canvas", {
     id: "preview-road",
     role: "img",
+    "data-view": "top-down",
     "aria-label": "Picture: your white car and the other car side by side at the start; the other car's indicator blinks",
   });
   const layout = layoutFor(window.innerWidth, window.innerHeight);
@@ -307,6 +309,7 @@ function previewFigure(preview) {
     h(
       "figcaption",
       {},
+      named ? "What you will see: the road from above. " : null,
       "The start of a drive: your white car and the other car side by side. The other car's indicator ",
       "blinks on the side of the lane it wants to reach.",
     ),
@@ -333,9 +336,119 @@ function previewFigure(preview) {
   return { el, destroy: () => cancelAnimationFrame(raf) };
 }
 
+const NO_WEBGL_NOTE = "(This browser cannot show the view from the driver's seat here, so the picture shows the "
+  + "road from above.)";
+
+/**
+ * The same start drawn from the driver's seat by the first-person renderer (web/common/firstperson.js,
+ * WebGL), for a study driven in the first-person view (or "vr", drawn as first-person on a screen): both
+ * cars side by side, the other car's indicator blinking. It draws again only when the blink or the
+ * picture's size changes, and gives its WebGL context back when the page moves on. Should the renderer
+ * fail to start, `onFail()` gives what takes the figure's place. Returns { el, destroy }.
+ */
+function firstPersonFigure(preview, onFail) {
+  const canvas = h("canvas", {
+    id: "preview-driver",
+    role: "img",
+    "data-view": "first-person",
+    "aria-label": "Picture: the view from the driver's seat of your car at the start: the road ahead, three mirrors "
+      + "and the speedometer; the other car is beside you, its indicator blinking",
+  });
+  const el = h(
+    "figure",
+    { class: "preview preview-first-person", id: "preview-first-person" },
+    canvas,
+    h(
+      "figcaption",
+      {},
+      "What you will see: the view from the driver's seat of your car, with the road ahead through the ",
+      "windscreen, three mirrors and the speedometer. At the start the other car is beside you; its indicator ",
+      "blinks on the side of the lane it wants to reach.",
+    ),
+  );
+  let view = null;
+  let raf = null;
+  let gone = false;
+  let instead = null;
+  let drawn = null; // what the last picture showed: the blink and the size
+  const fail = (err) => {
+    console.warn("the first-person picture could not be drawn", err);
+    cancelAnimationFrame(raf);
+    view?.dispose();
+    view = null;
+    if (gone || instead) return;
+    instead = onFail();
+    el.replaceWith(instead.el);
+  };
+  const draw = (now) => {
+    raf = requestAnimationFrame(draw);
+    const key = `${indicatorLit(now)} ${canvas.clientWidth}x${canvas.clientHeight}`;
+    if (key === drawn) return;
+    drawn = key;
+    try {
+      view.draw(preview.frame, preview.frame, 1, { nowMs: now });
+      canvas.dataset.drawn = String(Number(canvas.dataset.drawn ?? 0) + 1); // pictures drawn (for tests)
+    } catch (err) {
+      fail(err);
+    }
+  };
+  import("/web/common/firstperson.js")
+    .then(({ FirstPersonView }) => {
+      if (gone) return;
+      view = new FirstPersonView(canvas, preview);
+      raf = requestAnimationFrame(draw);
+    })
+    .catch(fail);
+  const destroy = () => {
+    gone = true;
+    cancelAnimationFrame(raf);
+    view?.dispose(); // the WebGL context, given back at once
+    view = null;
+    instead?.destroy?.();
+  };
+  return { el, destroy };
+}
+
+/** The pictures of the views this participant drives in (state.views): top-down, first-person or both
+ * (a participant who drives both views sees both, each captioned). Returns { el, destroy }. */
+function previewFigures(state) {
+  const kinds = [];
+  for (const v of state.views?.length ? state.views : ["top-down"]) {
+    const kind = v === "top-down" ? "top-down" : "first-person"; // "vr" is drawn as first-person on a screen
+    if (!kinds.includes(kind)) kinds.push(kind);
+  }
+  const noteEl = () => h("p", { class: "preview-note", id: "preview-note" }, NO_WEBGL_NOTE);
+  if (kinds.includes("first-person") && !webglAvailable()) {
+    // without WebGL: the picture from above, with a note (once, even if the study has both views)
+    const fig = previewFigure(state.preview, { named: true });
+    fig.el.append(noteEl());
+    return fig;
+  }
+  if (kinds.length === 1) {
+    if (kinds[0] === "top-down") return previewFigure(state.preview);
+    return firstPersonFigure(state.preview, () => {
+      const fig = previewFigure(state.preview, { named: true });
+      fig.el.append(noteEl());
+      return fig;
+    });
+  }
+  const figures = kinds.map((kind) =>
+    kind === "top-down" ? previewFigure(state.preview, { named: true })
+      : firstPersonFigure(state.preview, () => ({ el: noteEl() })));
+  return {
+    el: h(
+      "div",
+      { class: "previews", id: "previews" },
+      h("p", { class: "previews-lead" }, "Your drives are shown in two ways; you will drive in each of them:"),
+      figures.map((f) => f.el),
+    ),
+    destroy: () => figures.forEach((f) => f.destroy()),
+  };
+}
+
 export function instructionsView(state, ctx) {
   const [text, heading] = serverText(state.text_html, "How to drive");
-  const figure = state.preview ? previewFigure(state.preview) : null;
+  const figure = state.preview ? previewFigures(state) : null;
   const error = h("p", { class: "form-error", id: "instructions-error", role: "alert" });
   const start = h("button", { type: "button", class: "button primary", id: "instructions-start" }, "Start the practice drive");
   start.addEventListener("click", async () => {
