@@ -63,17 +63,18 @@ WATCH = """async () => {
 }"""
 
 
-def _sound_protocol(sound: bool):
-    """The practice drive only (a 3 s countdown; a 200 m road, long enough to speed up on), the cars side
-    by side at 15 m/s, the other car signalling towards the participant's lane from the start."""
+def _sound_protocol(sound: bool, view: str = "top-down"):
+    """The practice drive only (a 3 s countdown; a 200 m road, long enough to speed up on), in `view`, the
+    cars side by side at 15 m/s, the other car signalling towards the participant's lane from the start."""
     p = quick_protocol(countdown_s=3, trials=1, symmetric_start=True, alphas=[0.2], practice_road_m=200.0)
-    return p.model_copy(update={"view": p.view.model_copy(update={"sound": sound})})
+    return p.model_copy(update={"view": p.view.model_copy(update={"sound": sound, "views": [view]})})
 
 
 @pytest.fixture(scope="module")
 def studies(tmp_path_factory):
-    protocols = {"sound": _sound_protocol(True), "silent": _sound_protocol(False)}
-    with live_studies(tmp_path_factory.mktemp("sound"), protocols) as (server, links):
+    protocols = {"top-down": _sound_protocol(True), "first-person": _sound_protocol(True, "first-person"),
+                 "silent": _sound_protocol(False)}
+    with live_studies(tmp_path_factory.mktemp("sound"), protocols, pool_size=2) as (server, links):
         yield server, links
 
 
@@ -91,9 +92,11 @@ def _start_drive(browser, base: str, link: str):
     return page, errors
 
 
-def test_the_engine_follows_the_speed_and_the_indicator_ticks(browser, studies):
+@pytest.mark.parametrize("view", ["top-down", "first-person"])
+def test_the_engine_follows_the_speed_and_the_indicator_ticks(browser, studies, view):
     server, links = studies
-    page, errors = _start_drive(browser, server.base, links["sound"])
+    page, errors = _start_drive(browser, server.base, links[view])
+    assert page.evaluate("() => window.__driveDebug.viewKind") == view
     page.evaluate(WATCH)
     # a key press resumes the AudioContext where the browser held it back
     page.keyboard.press("Shift")
@@ -119,7 +122,7 @@ def test_the_engine_follows_the_speed_and_the_indicator_ticks(browser, studies):
         page.keyboard.up("ArrowUp")
     after = page.evaluate("() => window.__driveDebug.sound")
     w = page.evaluate("() => { const w = window.__soundWatch; window.__driveDebug.onDraw = null; return w; }")
-    print(f"\nsound: {before['hz']:.1f} Hz at {before['v']:.1f} m/s -> {after['engineHz']:.1f} Hz; "
+    print(f"\nsound ({view}): {before['hz']:.1f} Hz at {before['v']:.1f} m/s -> {after['engineHz']:.1f} Hz; "
           f"{w['frames']} pictures, {w['changes']} blink changes, {w['ticksAtChanges']} ticks")
     assert w["error"] is None, w["error"]
     assert after["running"] and after["engineHz"] > before["hz"]
