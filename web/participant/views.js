@@ -418,19 +418,16 @@ function previewFigures(state) {
     if (!kinds.includes(kind)) kinds.push(kind);
   }
   const noteEl = () => h("p", { class: "preview-note", id: "preview-note" }, NO_WEBGL_NOTE);
-  if (kinds.includes("first-person") && !webglAvailable()) {
-    // without WebGL: the picture from above, with a note (once, even if the study has both views)
-    const fig = previewFigure(state.preview, { named: true });
+  const fromAbove = () => {
+    // instead of the first-person picture: the one from above, with a note
+    const fig = previewFigure(state.preview);
     fig.el.append(noteEl());
     return fig;
-  }
+  };
+  // without WebGL: the picture from above, once, even if the study has both views
+  if (kinds.includes("first-person") && !webglAvailable()) return fromAbove();
   if (kinds.length === 1) {
-    if (kinds[0] === "top-down") return previewFigure(state.preview);
-    return firstPersonFigure(state.preview, () => {
-      const fig = previewFigure(state.preview, { named: true });
-      fig.el.append(noteEl());
-      return fig;
-    });
+    return kinds[0] === "top-down" ? previewFigure(state.preview) : firstPersonFigure(state.preview, fromAbove);
   }
   const figures = kinds.map((kind) =>
     kind === "top-down" ? previewFigure(state.preview, { named: true })
