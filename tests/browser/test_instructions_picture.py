@@ -23,6 +23,7 @@ pytestmark = [pytest.mark.browser, pytest.mark.integration]
 WAIT_MS = 120_000
 SKY = "#a9cbe8"  # web/common/firstperson.js, COLOURS.sky
 ASPHALT = "#464b52"  # web/common/firstperson.js and road.js, COLOURS.asphalt
+ROBOT = "#d62728"  # study_protocol/schema.py, the first colour of start.robot_palette
 FP = "canvas#preview-driver[data-view=first-person]"
 TD = "canvas#preview-road[data-view=top-down]"
 
@@ -74,6 +75,8 @@ def _check_first_person(page) -> None:
     # not blank: the sky above the road, the road ahead
     assert _share(shot, SKY, 6) > 0.05, "no sky in the first-person picture"
     assert _share(shot, ASPHALT, 6) > 0.02, "no road in the first-person picture"
+    # and the other car alongside, through a side window (the protocol's palette's first colour)
+    assert _share(shot, ROBOT, 10) > 0.003, "the other car is not in the first-person picture"
 
 
 def test_a_first_person_study_shows_the_view_from_the_drivers_seat(browser, studies):
