@@ -1,12 +1,14 @@
 """Frames per second of each driving view in headless Chromium on this machine.
 
-    python3 benchmarks/views.py [--seconds 10] [--width 1280 --height 720] [--views top-down,first-person]
+    python3 benchmarks/views.py [--seconds 10] [--width 1280 --height 720]
+                                [--views top-down,first-person,first-person:windscreen]
 
 Serves the repository's web/ folder on a loopback port (the same ES modules the participant page loads),
 opens a page in Debian's headless Chromium (software WebGL: SwiftShader, as the browser tests), and for
 each view draws a drive as the page does: frames of two cars pushed into the FrameBuffer at 5 Hz (the
 protocol's tick), every animation frame interpolated and drawn by RoadView (top-down) or FirstPersonView
-(first-person: windscreen, three mirrors, speedometer). The time between animation frames over the run
+(first-person: windscreen, side windows, three mirrors, speedometer, as the protocol's [view.first_person]
+defaults; `first-person:windscreen` the same without side windows). The time between animation frames over the run
 gives the median frames per second and the 5th percentile (the slow frames). Prints one JSON line per
 view. Nothing here is asserted: docs/benchmarks.md records the figures with the machine and the load.
 """
@@ -35,8 +37,10 @@ import { FrameBuffer } from "/web/common/road.js";
 import { SwitchableView } from "/web/common/viewswitch.js";
 const config = { road: { length_m: 200, lanes: 2, lane_width_m: 4 }, car: { length_m: 5, width_m: 1.8 },
                  human: { colour: "#f2f2f2", goal_lane: 1 }, robot: { colour: "#1f77b4", goal_lane: 0 } };
-window.runBench = async (kind, seconds) => {
-  const view = new SwitchableView(document.getElementById("road"), config);
+window.runBench = async (name, seconds) => {
+  const [kind, variant] = name.split(":");
+  const view = new SwitchableView(document.getElementById("road"),
+    { ...config, view_options: { side_windows: variant !== "windscreen" } });
   await view.setKind(kind);
   const buffer = new FrameBuffer(0.2);
   let tick = 0;
@@ -101,7 +105,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=720)
-    ap.add_argument("--views", default="top-down,first-person")
+    ap.add_argument("--views", default="top-down,first-person,first-person:windscreen")
     args = ap.parse_args()
     chromium = os.environ.get("MERGE_STUDY_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
