@@ -5,6 +5,7 @@ import { ApiError, createApi } from "./api.js";
 import { focusElement } from "./dom.js";
 import { createDriveView } from "./drive.js";
 import { webglAvailable } from "/web/common/webgl.js";
+import { vrSupport } from "/web/common/xrsupport.js";
 import { createStore } from "./store.js";
 import {
   consentView,
@@ -116,6 +117,9 @@ let lastState = null;
 // A study that shows the first-person view needs WebGL: a browser without it is told at once (before
 // consent), never shown a blank canvas in the middle of the study.
 const NEEDS_NO_DRIVE = new Set(["debrief", "screened_out", "declined", ...LEFT_STEPS]);
+// The same for a study with drives in a VR headset: a browser that cannot start VR is told why (asked
+// once, before the first step is shown; web/common/xrsupport.js).
+let vrKnown = null;
 
 function render(state, { force = false } = {}) {
   lastState = state;
@@ -123,6 +127,16 @@ function render(state, { force = false } = {}) {
   if ((state.views ?? []).includes("first-person") && !NEEDS_NO_DRIVE.has(state.step) && !webglAvailable()) {
     showMessage("no_webgl");
     return;
+  }
+  if ((state.views ?? []).includes("vr") && !NEEDS_NO_DRIVE.has(state.step)) {
+    if (!vrKnown) {
+      vrSupport().then((vr) => { vrKnown = vr; if (lastState === state) render(state, { force }); });
+      return;
+    }
+    if (!vrKnown.ok) {
+      showMessage("no_vr", `This browser cannot start VR: ${vrKnown.reason}.`);
+      return;
+    }
   }
   const key = `${state.step}:${state.trial_index ?? ""}`;
   // A running drive stays as it is when the same state comes again (it holds the WebSocket).

@@ -1,7 +1,8 @@
 // The driving step: the WebSocket of docs/protocol.md ("Driving"), the keyboard, and the render
 // loop that draws the road at the display's frame rate: top-down with web/common/road.js, or from the
 // driver's seat with web/common/firstperson.js (WebGL; loaded only when a trial's `hello` asks for
-// the first-person view). Both draw the same interpolated frames (FrameBuffer).
+// the first-person view), or in a VR headset with web/common/vr.js (WebXR; a VR trial's drive runs only
+// while the headset shows it: see _waitForVr). All draw the same interpolated frames (FrameBuffer).
 //
 // Test hook: with `debug=view` in the page's query string, `window.__driveDebug` gives the view
 // drawing now, the frame it drew last, `onDraw` (a function called right after every picture drawn,
@@ -27,6 +28,7 @@ const GO_MS = 700;
 const VIEW_LABELS = {
   "top-down": "Top-down view of the road: your white car and the other car",
   "first-person": "View from the driver's seat of your car: the road ahead, the other car, three mirrors and the speedometer",
+  vr: "The drive is shown in a VR headset; on the screen, the view from the driver's seat of your car",
 };
 
 // What ended the drive, in words true for every way it can end: nothing here says whether anyone
@@ -96,7 +98,9 @@ class DriveSession {
     this.keys = new KeySender((msg) => this._send(msg), { maxPerSecond: 30 });
     this._bindInput();
     this.raf = requestAnimationFrame(this._render);
-    this._connect();
+    this.vrGate = false; // a VR trial: the socket is open only while the headset shows the drive
+    if (state?.view === "vr") this._waitForVr(null);
+    else this._connect();
   }
 
   // --- DOM ---
@@ -138,6 +142,31 @@ class DriveSession {
         "It needs WebGL (3D graphics). Please contact the experimenter.");
     }
     this.canvas = this.view.canvas;
+  }
+
+  /** A VR trial is driven only in the headset (docs/protocol.md, "Views"): the socket, and so the drive,
+   * opens when the participant enters VR and closes when they leave it (the server pauses the drive
+   * until they are back); where VR cannot start, the view's panel says why and the drive never starts. */
+  async _waitForVr(hello) {
+    this.vrGate = true;
+    this._dropSocket();
+    clearInterval(this.pingTimer);
+    this._hideCountdown();
+    await this._useView("vr", hello);
+    const vr = this.view.kind === "vr" ? this.view.view : null;
+    if (!vr || this.destroyed) return;
+    this._hideMessage();
+    vr.onControl = (key, down) => this.keys.set(key, down); // a controller's thumbstick
+    vr.onPresentingChange = (on) => {
+      if (on) this._connect();
+      else if (!this.over) {
+        this.keys.releaseAll();
+        this._dropSocket();
+        clearTimeout(this.timers.reconnect);
+        this._hideCountdown();
+      }
+    };
+    if (vr.presenting) this._connect();
   }
 
   _showBanner(text, kind = "warn") {
@@ -205,7 +234,7 @@ class DriveSession {
 
   _render = (now) => {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
-    this.raf = requestAnimationFrame(this._render);
+    this.raf = this.view.requestFrame(this._render); // VR: the headset's frames (web/common/vr.js)
     this.meter.frame(now);
     const sample = this.buffer.sample(now);
     const frame = this.view.draw(sample.frameA, sample.frameB, sample.alpha, { nowMs: now });
@@ -275,6 +304,7 @@ class DriveSession {
 
   _connect() {
     if (this.destroyed || this.stopped || this.over) return;
+    if (this.vrGate && !this.view.presenting) return; // VR: not before the headset shows the drive
     this.timers.reconnect = null;
     this.hello = null;
     let ws;
@@ -358,6 +388,8 @@ class DriveSession {
   }
 
   _onHello(hello) {
+    if (hello.view === "vr" && !this.view.presenting) return void this._waitForVr(hello); // only in the headset
+    this.vrGate = hello.view === "vr";
     const newTrial = this.trialIndex != null && hello.trial_index !== this.trialIndex;
     const wasLost = this.lost;
     this.hello = hello;
@@ -365,7 +397,7 @@ class DriveSession {
     this.lost = false;
     this.reconnectAttempt = 0;
     this.trialIndex = hello.trial_index;
-    this._useView(hello.view === "first-person" ? "first-person" : "top-down", hello);
+    this._useView(["first-person", "vr"].includes(hello.view) ? hello.view : "top-down", hello);
     this.buffer = new FrameBuffer(hello.tick_s ?? 0.2);
     this._hideMessage();
     this._hideCountdown();
@@ -497,7 +529,7 @@ class DriveSession {
     this.keys.destroy();
     this._hideCountdown();
     this._hideBanner();
-    cancelAnimationFrame(this.raf);
+    this.view.cancelFrame(this.raf);
     const next = nextStep === "questions" ? "Next: two short questions." : null;
     const why = OUTCOME_TEXT[outcome] ?? null;
     this._showMessage(END_TITLE, "normal", [why, next].filter(Boolean).join(" ") || null);
@@ -508,7 +540,7 @@ class DriveSession {
   destroy() {
     if (this.destroyed) return;
     this.destroyed = true;
-    cancelAnimationFrame(this.raf);
+    this.view.cancelFrame(this.raf);
     clearInterval(this.pingTimer);
     this.meter.destroy();
     this.view.dispose();

@@ -572,6 +572,14 @@ MESSAGES.no_webgl = {
   reload: false,
 };
 
+MESSAGES.no_vr = {
+  title: "This study needs a VR headset",
+  text: "This drive is made for a VR headset: the road is shown in the headset, from the driver's seat. Please " +
+    "open your link in a browser on a computer with a VR headset connected (or in the headset's own browser). " +
+    "Nothing has been recorded yet.",
+  reload: false,
+};
+
 export function messageView(kind, detail = null) {
   const m = MESSAGES[kind] ?? MESSAGES.error;
   const heading = h("h1", { tabindex: "-1" }, m.title);

@@ -87,7 +87,8 @@ export async function render(root, [trialId], ctx) {
     overlay.hidden = false;
     fill(overlay, h("div", { class: "box" }, msg));
   });
-  viewPick.value = d.config.view ?? "top-down"; // the view the participant drove in
+  // the view the participant drove in (a VR drive is replayed from the same seat, on the screen)
+  viewPick.value = d.config.view === "vr" ? "first-person" : d.config.view ?? "top-down";
   viewPick.dispatchEvent(new Event("change"));
 
   const answers = t.answers.length

@@ -80,7 +80,8 @@ export function render(root, [publicId]) {
         state.hello = msg;
         view.setConfig(msg);
         if (state.hello.view && !viewPick.dataset.touched) {
-          viewPick.value = msg.view; // the participant's own view, until the experimenter picks one
+          // the participant's own view, until the experimenter picks one (VR: the same seat, on the screen)
+          viewPick.value = msg.view === "vr" ? "first-person" : msg.view;
           viewPick.dispatchEvent(new Event("change"));
         }
         buffer = new FrameBuffer(msg.tick_s);
