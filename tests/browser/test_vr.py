@@ -173,3 +173,35 @@ def test_a_vr_drive_that_cannot_start_vr_does_not_start(browser, server):
     assert "does not start" in text
     assert _trials(server, "vrfail") == []
     page.close()
+
+
+def test_leaving_vr_pauses_the_drive_until_the_participant_is_back(browser, server):
+    """The headset's session ends mid-drive (the participant took it off, or pressed its system
+    button): the page closes the drive's socket, so the server pauses the drive; Enter VR again resumes
+    it (a resumed hello, a countdown), and the drive is stored once, as driven in VR."""
+    page = browser.new_page(viewport={"width": 1280, "height": 720})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.add_init_script(script=EMULATOR)
+    join_and_answer_demographics(page, server.base + server.study_link + "?label=vrleave")
+    page.wait_for_selector("#instructions-start", timeout=120_000)
+    page.goto(page.url.split("?")[0] + "?debug=view")
+    page.click("#instructions-start")
+    page.keyboard.down("ArrowDown")  # slow: the drive is still on the road when the test leaves VR
+    page.click("#vr-enter", timeout=120_000)
+    page.wait_for_function("() => (window.__driveDebug?.frame?.tick ?? 0) > 5", polling=100, timeout=180_000)
+    page.evaluate("() => window.__driveDebug.view.session.end()")
+    page.wait_for_selector("#vr-panel[data-state=left]", state="attached", timeout=120_000)
+    assert page.evaluate("() => window.__driveDebug.owner.ws") is None
+    assert "the drive is paused" in page.inner_text("#vr-panel")
+    page.click("#vr-enter")
+    page.wait_for_function("() => /Connection restored/.test(document.getElementById('banner')?.textContent ?? '')",
+                           polling=100, timeout=180_000)  # the server's `hello` said resumed
+    page.keyboard.up("ArrowDown")
+    page.keyboard.down("ArrowUp")
+    page.wait_for_selector('.answer[data-q="q1"][data-value="1"]', timeout=180_000)
+    page.keyboard.up("ArrowUp")
+    [trial] = _trials(server, "vrleave")
+    assert trial.view == "vr" and trial.outcome not in (None, "aborted"), (trial.view, trial.outcome)
+    assert errors == []
+    page.close()

@@ -44,6 +44,21 @@ const TEXT = {
   unavailable: ["This drive is made for a VR headset", null],
 };
 
+/** `text` in lines at most `width` pixels wide in the context's font. */
+function wrap(ctx, text, width) {
+  const lines = [];
+  let line = "";
+  for (const word of text.split(/\s+/)) {
+    const next = line ? `${line} ${word}` : word;
+    if (line && ctx.measureText(next).width > width) {
+      lines.push(line);
+      line = word;
+    } else line = next;
+  }
+  if (line) lines.push(line);
+  return lines;
+}
+
 export class VRView {
   constructor(canvas, config) {
     this.canvas = canvas;
@@ -279,7 +294,9 @@ export class VRView {
     const notes = [];
     for (const id of PAGE_TEXT_IDS) {
       const el = document.getElementById(id);
-      if (el && !el.hidden && el.textContent.trim()) notes.push(el.textContent.trim());
+      if (!el || el.hidden) continue;
+      const parts = el.children.length ? [...el.children].map((c) => c.textContent) : [el.textContent];
+      for (const t of parts) if (t.trim()) notes.push(t.trim());
     }
     const key = [speed, dist, ...notes].join("|");
     if (key === this.panelKey) return;
@@ -297,7 +314,9 @@ export class VRView {
     ctx.fillText(dist, w / 2, 100);
     ctx.fillStyle = "#ffe066";
     ctx.font = "bold 28px system-ui, Arial, sans-serif";
-    notes.slice(0, 3).forEach((t, i) => ctx.fillText(t.length > 38 ? `${t.slice(0, 37)}…` : t, w / 2, 150 + 34 * i));
+    const lines = [];
+    for (const t of notes) lines.push(...wrap(ctx, t, w - 32));
+    lines.slice(0, 3).forEach((t, i) => ctx.fillText(t, w / 2, 150 + 34 * i));
     this.panelTexture.needsUpdate = true;
   }
 
