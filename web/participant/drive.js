@@ -1,7 +1,8 @@
 // The driving step: the WebSocket of docs/protocol.md ("Driving"), the keyboard, and the render
 // loop that draws the road at the display's frame rate: top-down with web/common/road.js, or from the
 // driver's seat with web/common/firstperson.js (WebGL; loaded only when a trial's `hello` asks for
-// the first-person view). Both draw the same interpolated frames (FrameBuffer).
+// the first-person view), or in a VR headset with web/common/vr.js (WebXR; a VR trial's drive runs only
+// while the headset shows it: see _waitForVr). All draw the same interpolated frames (FrameBuffer).
 //
 // Test hook: with `debug=view` in the page's query string, `window.__driveDebug` gives the view
 // drawing now, the frame it drew last, `onDraw` (a function called right after every picture drawn,
@@ -29,11 +30,13 @@ const VIEW_LABELS = {
   "top-down": "Top-down view of the road: your white car and the other car",
   "first-person": "View from the driver's seat of your car: the road ahead through the windscreen and the side "
     + "windows, the other car, three mirrors and the speedometer",
+  vr: "The drive is shown in a VR headset; on the screen, the view from the driver's seat of your car",
 };
 // the view named on screen at every drive (below the road, where it covers nothing)
 const VIEW_NAMES = {
   "top-down": "View: from above the road",
   "first-person": "View: from the driver's seat",
+  vr: "View: from the driver's seat, in the VR headset",
 };
 const GLANCE_KEYS = { KeyA: "left", KeyD: "right" }; // by position on the keyboard, whatever its layout
 
@@ -106,7 +109,9 @@ class DriveSession {
     this.keys = new KeySender((msg) => this._send(msg), { maxPerSecond: 30 });
     this._bindInput();
     this.raf = requestAnimationFrame(this._render);
-    this._connect();
+    this.vrGate = false; // a VR trial: the socket is open only while the headset shows the drive
+    if (state?.view === "vr") this._waitForVr(null);
+    else this._connect();
   }
 
   // --- DOM ---
@@ -165,7 +170,8 @@ class DriveSession {
   _viewShown(kind, hello) {
     const fp = kind !== "top-down";
     this.viewNameEl.textContent = VIEW_NAMES[kind] ?? VIEW_NAMES["first-person"];
-    this.glanceOn = fp && (hello?.view_options?.glance ?? true);
+    // in a VR headset the participant turns their own head: no glance keys there
+    this.glanceOn = fp && kind !== "vr" && (hello?.view_options?.glance ?? true);
     this.glanceHintEl.hidden = !this.glanceOn;
     if (this.glanceOn) this.meter.glancesOn();
     this.stageEl.classList.toggle("stage-fp", fp);
@@ -211,6 +217,31 @@ class DriveSession {
       el.style.top = `${cy - hgt / 2}px`;
       el.style.scale = String(k);
     }
+  }
+
+  /** A VR trial is driven only in the headset (docs/protocol.md, "Views"): the socket, and so the drive,
+   * opens when the participant enters VR and closes when they leave it (the server pauses the drive
+   * until they are back); where VR cannot start, the view's panel says why and the drive never starts. */
+  async _waitForVr(hello) {
+    this.vrGate = true;
+    this._dropSocket();
+    clearInterval(this.pingTimer);
+    this._hideCountdown();
+    await this._useView("vr", hello);
+    const vr = this.view.kind === "vr" ? this.view.view : null;
+    if (!vr || this.destroyed) return;
+    this._hideMessage();
+    vr.onControl = (key, down) => this.keys.set(key, down); // a controller's thumbstick
+    vr.onPresentingChange = (on) => {
+      if (on) this._connect();
+      else if (!this.over) {
+        this.keys.releaseAll();
+        this._dropSocket();
+        clearTimeout(this.timers.reconnect);
+        this._hideCountdown();
+      }
+    };
+    if (vr.presenting) this._connect();
   }
 
   _showBanner(text, kind = "warn") {
@@ -278,7 +309,7 @@ class DriveSession {
 
   _render = (now) => {
     if (this.destroyed || this.over) return; // after the end the last picture stays, still
-    this.raf = requestAnimationFrame(this._render);
+    this.raf = this.view.requestFrame(this._render); // VR: the headset's frames (web/common/vr.js)
     this.meter.frame(now);
     const sample = this.buffer.sample(now);
     const frame = this.view.draw(sample.frameA, sample.frameB, sample.alpha, { nowMs: now });
@@ -376,6 +407,7 @@ class DriveSession {
 
   _connect() {
     if (this.destroyed || this.stopped || this.over) return;
+    if (this.vrGate && !this.view.presenting) return; // VR: not before the headset shows the drive
     this.timers.reconnect = null;
     this.hello = null;
     let ws;
@@ -459,6 +491,8 @@ class DriveSession {
   }
 
   _onHello(hello) {
+    if (hello.view === "vr" && !this.view.presenting) return void this._waitForVr(hello); // only in the headset
+    this.vrGate = hello.view === "vr";
     const newTrial = this.trialIndex != null && hello.trial_index !== this.trialIndex;
     const wasLost = this.lost;
     this.hello = hello;
@@ -467,7 +501,7 @@ class DriveSession {
     this.reconnectAttempt = 0;
     this.trialIndex = hello.trial_index;
     if (hello.view_options?.sound && !this.sound && !this.over) this.sound = new DriveSound();
-    this._useView(hello.view === "first-person" ? "first-person" : "top-down", hello);
+    this._useView(["first-person", "vr"].includes(hello.view) ? hello.view : "top-down", hello);
     this.buffer = new FrameBuffer(hello.tick_s ?? 0.2);
     this._hideMessage();
     this._hideCountdown();
@@ -600,7 +634,7 @@ class DriveSession {
     this.keys.destroy();
     this._hideCountdown();
     this._hideBanner();
-    cancelAnimationFrame(this.raf);
+    this.view.cancelFrame(this.raf);
     this.sound?.stop();
     const next = nextStep === "questions" ? "Next: two short questions." : null;
     const why = OUTCOME_TEXT[outcome] ?? null;
@@ -612,7 +646,7 @@ class DriveSession {
   destroy() {
     if (this.destroyed) return;
     this.destroyed = true;
-    cancelAnimationFrame(this.raf);
+    this.view.cancelFrame(this.raf);
     clearInterval(this.pingTimer);
     this.meter.destroy();
     this.sound?.stop();
