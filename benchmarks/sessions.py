@@ -48,9 +48,12 @@ from tests.integration.live_server import live_server, quick_protocol  # noqa: E
 MB = 2**20
 
 
-async def one_session(base: str, ws_base: str, link: str, index: int, stats: dict, toggle_up: bool = False) -> str:
+async def one_session(base: str, ws_base: str, link: str, index: int, stats: dict, toggle_up: bool = False,
+                      gate: dict | None = None) -> str:
     """One participant; `toggle_up`: holds Up every other 2 s (an active participant, whose drive may
-    collide), else holds no key (a passive one)."""
+    collide), else holds no key (a passive one). `gate` ({"ready": counter list, "go": Event, "delay_s":
+    seconds}): the participant gets ready (consent to instructions), then waits for `go` and opens its
+    drive `delay_s` after it (every participant ready, all drives opening within a few seconds)."""
     t_join = time.monotonic()
     async with httpx.AsyncClient(base_url=base, timeout=60) as c:
         r = await c.get(link + f"?label=bench{index}", follow_redirects=False)
@@ -58,6 +61,11 @@ async def one_session(base: str, ws_base: str, link: str, index: int, stats: dic
         await c.post(f"/api/p/{token}/consent", json={"agree": True})
         await c.post(f"/api/p/{token}/demographics", json={"gender": "female", "age": 30, "driving_licence": True})
         await c.post(f"/api/p/{token}/instructions", json={})
+    if gate is not None:
+        gate["ready"].append(index)
+        await gate["go"].wait()
+        await asyncio.sleep(gate["delay_s"])
+        t_join = time.monotonic()
     for attempt in range(20):  # a busy node closes with 1013: try again, as the page does
         try:
             async with websockets.connect(f"{ws_base}/ws/p/{token}", open_timeout=60) as ws:
@@ -174,10 +182,13 @@ def _env(start_method: str) -> None:
 
 
 def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_rate: float = 10.0,
-        road_m: float = 400.0, toggle_up: bool = False) -> dict:
+        road_m: float = 400.0, toggle_up: bool = False, open_within_s: float | None = None,
+        seed: int = 0) -> dict:
     """N participants arriving at `arrival_rate` per second, each driving one trial of `road_m`; the
     headline lateness is the steady window while all N drive at once (from the last arrival's first
-    frame to the first drive's end), the `run_*` figures cover the whole run, arrivals included."""
+    frame to the first drive's end), the `run_*` figures cover the whole run, arrivals included.
+    `open_within_s`: every participant gets ready first (consent to instructions, not timed), then
+    all open their drives at random moments within that many seconds (seeded by `seed`)."""
     _env(start_method)
     with tempfile.TemporaryDirectory() as tmp:
         protocol = bench_protocol(road_m, 1)
@@ -201,10 +212,23 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
 
             async def main():
                 tasks = []
+                gates = [None] * n
+                if open_within_s is not None:
+                    rng = np.random.default_rng(seed)
+                    go, ready = asyncio.Event(), []
+                    gates = [{"go": go, "ready": ready, "delay_s": float(d)}
+                             for d in rng.uniform(0.0, open_within_s, n)]
                 for i in range(n):
                     tasks.append(asyncio.create_task(one_session(srv.base, srv.ws_base, srv.study_link, i, stats,
-                                                                 toggle_up)))
+                                                                 toggle_up, gates[i])))
                     await asyncio.sleep(1.0 / arrival_rate)
+                if open_within_s is not None:
+                    while len(ready) < n and not any(t.done() for t in tasks):
+                        await asyncio.sleep(0.1)
+                    await asyncio.to_thread(srv.ops, "timing/reset", "POST")
+                    nonlocal t0, cpu0
+                    t0, cpu0 = time.monotonic(), cpu_seconds(server)
+                    go.set()
                 while len(stats["driving"]) < n and not any(t.done() for t in tasks):
                     await asyncio.sleep(0.1)
                 if not any(t.done() for t in tasks):  # all N drive at once: the steady window
@@ -226,10 +250,15 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
             health = srv.ops("status")
     lat = np.array(stats["latency"]) if stats["latency"] else np.array([np.nan])
     mem = summarise_memory(mem_mid, n) if mem_mid else {}
+    spans = [(rows[0][0], rows[-1][0]) for rows in stats.get("arrivals", {}).values() if rows]
+    at_once = max((sum(1 for a, b in spans if a <= t <= b) for t, _ in spans), default=0)
     out = {
         "sessions": n, "world": world, "start_method": start_method, "pool_size": pool,
-        "arrival_rate_per_s": arrival_rate, "road_m": road_m,
+        "arrival_rate_per_s": arrival_rate, "road_m": road_m, "open_within_s": open_within_s, "seed": seed,
+        "keys": "toggle" if toggle_up else "none",
         "outcomes": {o: outcomes.count(o) for o in set(outcomes)},
+        "drove": len(stats["driving"]), "at_once": at_once,
+        "node_uss_per_driver_mb": mem["uss_total_mb"] / n if mem else None,
         "frame_gaps": sum(stats["gaps"]), "wall_s": wall, "workers_spawned": health.get("workers_spawned"),
         "run_cpu_percent": 100.0 * (cpu1 - cpu0) / wall,
         "run_frame_latency_p50_ms": float(np.percentile(lat, 50)),
@@ -250,6 +279,9 @@ def run(n: int, world: str, pool_size: int | None, start_method: str, arrival_ra
             "arrivals_ticks": before["ticks"], "arrivals_lateness_p99_ms": before.get("p99_ms"),
             "arrivals_lateness_max_ms": before.get("max_ms"), "arrivals_missed_ticks": before["missed"],
             "after_window_missed_ticks": rest["missed"] - t["missed"],
+            # the whole run: from the first drive's opening (with --open-within) to the last drive's end
+            "run_missed_ticks": before["missed"] + rest["missed"],
+            "run_lateness_p99_ms": max(v for v in (before.get("p99_ms"), rest.get("p99_ms"), 0.0) if v is not None),
         })
     else:
         out.update({"steady_s": 0.0, "ticks": rest["ticks"], "lateness_p50_ms": rest.get("p50_ms"),
@@ -321,6 +353,9 @@ def main() -> None:
     ap.add_argument("--road", type=float, default=400.0, help="the sweep's drive length [m] (default 400)")
     ap.add_argument("--keys", default="none", choices=["none", "toggle"],
                     help="none: a passive participant (default); toggle: Up held every other 2 s")
+    ap.add_argument("--open-within", type=float, default=None, metavar="S",
+                    help="every participant ready first, then all open their drives within S seconds")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each N (seeds 0, 1, ...)")
     ap.add_argument("--burst", type=float, nargs=3, metavar=("RUNNING", "JOINING", "WITHIN_S"))
     ap.add_argument("--json", type=Path, help="write every row as JSON here too")
     args = ap.parse_args()
@@ -333,10 +368,15 @@ def main() -> None:
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     rows, bursts = [], []
     for n in args.sessions:
-        rows.append(run(n, args.world, args.pool_size, args.start_method, args.arrival_rate, args.road, toggle_up))
-        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+        for rep in range(args.repeat):
+            rows.append(run(n, args.world, args.pool_size, args.start_method, args.arrival_rate, args.road,
+                            toggle_up, args.open_within, seed=rep))
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+            if args.json:  # every row as it comes (a long sweep keeps what it measured)
+                args.json.write_text(json.dumps({"sessions": rows, "bursts": bursts}, indent=1))
     if rows:
-        cols = ["sessions", "steady_s", "ticks", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms",
+        cols = ["sessions", "seed", "drove", "at_once", "run_lateness_p99_ms", "run_missed_ticks",
+                "node_uss_per_driver_mb", "steady_s", "ticks", "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms",
                 "missed_ticks", "frame_gaps", "frame_latency_p50_ms", "frame_latency_p99_ms", "cpu_percent",
                 "arrivals_lateness_p99_ms", "arrivals_missed_ticks",
                 "mem_busy_worker_uss_mb", "mem_busy_worker_pss_mb", "mem_uss_total_mb", "mem_pss_total_mb",

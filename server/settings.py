@@ -7,8 +7,9 @@ Fields:
 - ``host``, ``port``: where the HTTP server listens.
 - ``secret_key``: signs cookies; empty means generated once and kept in ``data/secret.key``
   (read it with ``Settings.resolved_secret_key()``).
-- ``pool_size``: idle session workers kept started ahead per node, at least (the pool keeps more
-  while participants arrive fast; server/runtime/pool.py).
+- ``pool_size``: session workers kept started ahead per node at rest; while participants drive, that
+  many less the busy ones, at least 2 (the pool keeps more while participants arrive fast;
+  server/runtime/pool.py).
 - ``max_workers``: session worker processes per node at most (``0``, the default: no cap); an
   arrival beyond it is asked to try again (close 1013) and its page reconnects.
 - ``worker_start``: ``forkserver`` (default: workers forked from one process that loaded their code

@@ -55,7 +55,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import Select, and_, case, func, select, update
+from sqlalchemy import Connection, Select, and_, case, func, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -339,11 +339,33 @@ def tick_row(trial_id: int, tick: SimTick) -> dict:
     return row
 
 
-def add_ticks(s: Session, trial_id: int, ticks: Sequence[SimTick]) -> None:
-    """Store ticks of a trial in one statement; ticks already stored are left as they are."""
+@functools.lru_cache(maxsize=4)
+def _tick_insert(dialect: str):
+    """The ticks' INSERT ... ON CONFLICT DO NOTHING on the table itself (Core: no ORM bulk layer, about
+    half the CPU of an ORM insert per batch; benchmarks/tick_path.py), built once per backend."""
+    table = Tick.__table__
+    if dialect == "postgresql":
+        stmt = postgresql.insert(table)
+    elif dialect == "sqlite":
+        stmt = sqlite.insert(table)
+    else:
+        raise NotImplementedError(f"backend {dialect!r}")
+    return stmt.on_conflict_do_nothing(index_elements=["trial_id", "tick"])
+
+
+def store_ticks(conn: Connection, trial_id: int, ticks: Sequence[SimTick]) -> None:
+    """Store ticks of a trial in one statement on a connection (in its transaction); ticks already
+    stored are left as they are. The session worker's writer stores its batches this way."""
     rows = [tick_row(trial_id, t) for t in ticks]
     if rows:
-        s.execute(_insert(s, Tick).on_conflict_do_nothing(index_elements=["trial_id", "tick"]), rows)
+        conn.execute(_tick_insert(conn.dialect.name), rows)
+
+
+def add_ticks(s: Session, trial_id: int, ticks: Sequence[SimTick]) -> None:
+    """Store ticks of a trial in one statement, in the session's transaction; ticks already stored are
+    left as they are. Pending ORM changes are flushed first (a Core statement does not autoflush)."""
+    s.flush()
+    store_ticks(s.connection(), trial_id, ticks)
 
 
 def finish_trial(s: Session, trial_id: int, result: TrialResult | None, *, outcome: str | None = None) -> Trial:

@@ -1,9 +1,13 @@
 """A pool of session worker processes, kept ahead of the arrivals so a trial starts without waiting.
 
 Policy (sized to the load):
-- Idle workers kept started ahead: `target_idle()`, at least `size` and more while participants
-  arrive fast: the arrival rate of the last `window_s` times `lead_s` (how far ahead to be ready).
-  A burst of 50 arrivals in 10 s thus finds the pool growing ahead of it instead of behind it.
+- Idle workers kept started ahead: `target_idle()`. At rest `size` of them; while workers are busy,
+  `size` less the busy ones but never fewer than `min(size, MIN_SPARE)`: `size` is what a node keeps
+  ready for a wave of arrivals, and the wave, once it drives, does not need another `size` spares
+  (each spare is a process of about 7 MB USS, and its start is CPU work on the cores the running drives
+  need: docs/benchmarks.md). More while participants arrive fast: the arrival rate of the last
+  `window_s` times `lead_s` (how far ahead to be ready). A burst of 50 arrivals in 10 s thus finds the
+  pool growing ahead of it instead of behind it.
 - At most `max_starting` workers are starting at once (a start is CPU work on the cores the running
   drives need), unless a participant is waiting for one, which always starts at once.
 - A worker whose trial ended goes back to the idle list (most recently used first: its world and
@@ -37,6 +41,7 @@ from server.runtime.worker import worker_main
 log = logging.getLogger("merge_study.pool")
 
 START_METHODS = ("forkserver", "spawn")
+MIN_SPARE = 2  # idle workers kept while the node is busy, whatever it drives (at most `size`)
 ZYGOTE = "server.runtime.zygote"  # what the fork server imports once
 
 
@@ -198,11 +203,13 @@ class WorkerPool:
         return len(self._arrivals) / self.window_s
 
     def target_idle(self) -> int:
-        """How many idle workers to keep started ahead now: `size`, or what the recent arrivals
-        need over the next `lead_s`, whichever is more (within `max_workers`)."""
-        target = max(self.size, math.ceil(self.arrival_rate() * self.lead_s))
+        """How many idle workers to keep started ahead now: the floor (`size` less the busy workers, at
+        least `min(size, MIN_SPARE)`), or what the recent arrivals need over the next `lead_s`,
+        whichever is more (within `max_workers`)."""
+        busy = len(self._all) - len(self._idle)
+        floor = max(self.size - busy, min(self.size, MIN_SPARE))
+        target = max(floor, math.ceil(self.arrival_rate() * self.lead_s))
         if self.max_workers:
-            busy = len(self._all) - len(self._idle)
             target = min(target, max(self.max_workers - busy, 0))
         return target
 

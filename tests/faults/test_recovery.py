@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 
 import pytest
 
@@ -174,3 +175,46 @@ def test_the_store_is_bounded_by_the_writers_progress_not_by_wall_time(db, proto
         assert store.check(now + 0.2) is None and store.stall_s == 0.0 and store.backlog == 0
     finally:
         writer.close()
+
+
+def test_the_tick_writer_runs_nicer_than_the_tick_loop_and_stores_its_batches_exactly(db, protocol):
+    """The writer thread lowers its own priority (Linux: a thread's nice value), never the tick loop's,
+    and its tick-only batches (Core statements, no ORM session) store every tick as the ORM path would:
+    each tick once, values as handed over, a batch handed over twice stored once."""
+    import os
+    import sys
+
+    from server.runtime.worker import WRITER_NICE, TickWriter
+    from tests.db.scripted import run_scripted
+
+    pid, _ = _at_trial(db, protocol)
+    with db.session() as s:
+        p = s.get(Participant, pid)
+        trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
+        spec = flow.current_spec(p)
+    result, ticks = run_scripted(protocol, spec)
+    main_nice = os.getpriority(os.PRIO_PROCESS, 0)
+    writer = TickWriter(db, every_s=0.05)
+    try:
+        half = max(len(ticks) // 2, 1)  # the scripted drive's length depends on the drawn trial
+        for tick in ticks[:half]:
+            writer.add(trial.id, tick)
+        assert writer.drain(30)
+        assert writer.stored == half
+        if sys.platform.startswith("linux"):
+            tid = writer._thread.native_id
+            assert os.getpriority(os.PRIO_PROCESS, tid) == min(main_nice + WRITER_NICE, 19) == writer.nice
+            assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice  # this thread kept its own
+        for tick in ticks[half // 2:]:  # some of them again (a retried batch): stored once
+            writer.add(trial.id, tick)
+        assert writer.end(trial.id, result, timeout_s=30)
+    finally:
+        writer.close()
+    with db.session() as s:
+        stored = q.ticks_of(s, trial.id)
+        assert [t.tick for t in stored] == [t.tick for t in ticks]
+        for row, tick in zip(stored, ticks, strict=True):
+            assert (row.human_y, row.robot_y, row.human_action, row.keys) == \
+                (tick.human.y if tick.human else None, tick.robot.y if tick.robot else None, tick.human_action,
+                 tick.keys or "")
+        assert s.get(Trial, trial.id).outcome == result.outcome

@@ -16,7 +16,7 @@ import time
 import psutil
 import pytest
 
-from server.runtime.pool import PoolFull, WorkerPool
+from server.runtime.pool import MIN_SPARE, PoolFull, WorkerPool
 
 
 def _url(tmp_path) -> str:
@@ -68,6 +68,37 @@ def test_arrivals_raise_the_idle_target_the_starts_are_staged_and_the_surplus_is
             await _until(lambda: pool.target_idle() == 1, 10)
             await _until(lambda: pool.running == 1, 30)
             assert pool.idle == 1
+        finally:
+            await pool.close()
+
+    asyncio.run(scenario())
+
+
+def test_a_wave_that_drives_does_not_keep_a_second_wave_of_spares(tmp_path):
+    """`size` workers are ready for a wave of arrivals; once they drive, the pool keeps
+    max(size - busy, min(size, MIN_SPARE)) idle (plus what the arrival rate asks for), not `size`
+    more; when the wave is over the floor is `size` again."""
+    async def scenario():
+        size = 5
+        # a long window with a short lead: the five arrivals ask for ceil(5 / 600 s x 0.1 s) = 1
+        pool = WorkerPool(_url(tmp_path), size=size, lead_s=0.1, window_s=600.0, idle_timeout_s=0.3)
+        await pool.start()
+        try:
+            await _until(lambda: pool.idle == size and pool.starting == 0)
+            assert pool.target_idle() == size  # at rest: a wave's worth
+            taken = []
+            floors = []
+            for i in range(size):
+                taken.append(await pool.acquire())
+                floors.append(pool.target_idle())
+            assert floors == [max(size - (i + 1), MIN_SPARE) for i in range(size)], floors
+            # the idle surplus goes once idle long enough; the pool settles at the floor, not at `size` more
+            await _until(lambda: pool.idle == MIN_SPARE and pool.starting == 0, 30)
+            assert pool.running == size + MIN_SPARE
+            assert all(h.alive for h in taken)
+            for h in taken:
+                pool.release(h)
+            assert pool.target_idle() == size  # the wave is over: ready for the next one
         finally:
             await pool.close()
 
