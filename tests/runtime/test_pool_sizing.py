@@ -88,7 +88,7 @@ def test_a_wave_that_drives_does_not_keep_a_second_wave_of_spares(tmp_path):
             assert pool.target_idle() == size  # at rest: a wave's worth
             taken = []
             floors = []
-            for i in range(size):
+            for _ in range(size):
                 taken.append(await pool.acquire())
                 floors.append(pool.target_idle())
             assert floors == [max(size - (i + 1), MIN_SPARE) for i in range(size)], floors
