@@ -46,11 +46,6 @@ STORE_BACKLOG_TICKS = int(os.environ.get("MERGE_STUDY_STORE_BACKLOG_TICKS", "300
 # How long a worker waits for the database to store a trial's end before it gives the trial up [s]
 END_BOUND_S = float(os.environ.get("MERGE_STUDY_END_BOUND_S", "120"))
 RETRY_S = 0.5
-# The writer thread runs this much nicer than the tick loop (Linux: a thread's own nice value), so that
-# on a busy node the 5 Hz loops of every drive get the CPU first and the writers take what is left
-# (what they store can wait a second; a tick cannot). CFS still gives a nice-10 thread about a tenth of
-# a contended core, so the writer keeps progressing (StoreProgress bounds it). 0 turns it off.
-WRITER_NICE = int(os.environ.get("MERGE_STUDY_WRITER_NICE", "10"))
 # Of each tick, this much is kept for everything but the planner (SUMO, recording, sending), so that
 # the paper's anytime planner, whose budget is one whole step, cannot make the 5 Hz loop drift.
 TICK_RESERVE_S = 0.03
@@ -79,21 +74,6 @@ def robot_signal(model: TaskModel, tick: Tick, robot_goal: int) -> str | None:
     if tick.robot is None or tick.robot_lane == robot_goal:
         return None
     return "left" if robot_goal > (tick.robot_lane or 0) else "right"
-
-
-def lower_thread_priority(nice: int) -> int | None:
-    """Raise the calling thread's nice value by `nice` (Linux sets nice per thread; lowering a priority
-    needs no privilege); the new value, or None where the platform cannot (the thread runs as it was)."""
-    if nice <= 0:
-        return None
-    try:
-        tid = threading.get_native_id()
-        current = os.getpriority(os.PRIO_PROCESS, tid)
-        os.setpriority(os.PRIO_PROCESS, tid, min(current + nice, 19))
-        return os.getpriority(os.PRIO_PROCESS, tid)
-    except (AttributeError, OSError) as exc:  # not Linux, or refused: a scheduling hint only
-        log.debug("could not lower the writer thread's priority: %s", exc)
-        return None
 
 
 def frame_data(model: TaskModel, tick: Tick, robot_goal: int, road_length_m: float) -> dict:
@@ -143,7 +123,6 @@ class TickWriter:
         self._inflight_n = 0  # ticks in the batch being stored now
         self.stored = 0  # ticks stored so far (the writer's progress)
         self.failures = 0
-        self.nice: int | None = None
         self._thread = threading.Thread(target=self._run, name="tick-writer", daemon=True)
         self._thread.start()
 
@@ -210,8 +189,6 @@ class TickWriter:
 
     def _run(self) -> None:
         from sqlalchemy.exc import InterfaceError, OperationalError
-
-        self.nice = lower_thread_priority(WRITER_NICE)  # the writer's nice value (None: left as it was)
 
         from server.db import queries
         from server.runtime import flow

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import threading
 
 import pytest
 
@@ -177,14 +176,10 @@ def test_the_store_is_bounded_by_the_writers_progress_not_by_wall_time(db, proto
         writer.close()
 
 
-def test_the_tick_writer_runs_nicer_than_the_tick_loop_and_stores_its_batches_exactly(db, protocol):
-    """The writer thread lowers its own priority (Linux: a thread's nice value), never the tick loop's,
-    and its tick-only batches (Core statements, no ORM session) store every tick as the ORM path would:
-    each tick once, values as handed over, a batch handed over twice stored once."""
-    import os
-    import sys
-
-    from server.runtime.worker import WRITER_NICE, TickWriter
+def test_the_tick_writers_core_batches_store_every_tick_exactly_once(db, protocol):
+    """The writer's tick-only batches (Core statements, no ORM session) store every tick as the ORM
+    path would: each tick once, values as handed over, a batch handed over twice stored once."""
+    from server.runtime.worker import TickWriter
     from tests.db.scripted import run_scripted
 
     pid, _ = _at_trial(db, protocol)
@@ -193,7 +188,6 @@ def test_the_tick_writer_runs_nicer_than_the_tick_loop_and_stores_its_batches_ex
         trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
         spec = flow.current_spec(p)
     result, ticks = run_scripted(protocol, spec)
-    main_nice = os.getpriority(os.PRIO_PROCESS, 0)
     writer = TickWriter(db, every_s=0.05)
     try:
         half = max(len(ticks) // 2, 1)  # the scripted drive's length depends on the drawn trial
@@ -201,10 +195,6 @@ def test_the_tick_writer_runs_nicer_than_the_tick_loop_and_stores_its_batches_ex
             writer.add(trial.id, tick)
         assert writer.drain(30)
         assert writer.stored == half
-        if sys.platform.startswith("linux"):
-            tid = writer._thread.native_id
-            assert os.getpriority(os.PRIO_PROCESS, tid) == min(main_nice + WRITER_NICE, 19) == writer.nice
-            assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice  # this thread kept its own
         for tick in ticks[half // 2:]:  # some of them again (a retried batch): stored once
             writer.add(trial.id, tick)
         assert writer.end(trial.id, result, timeout_s=30)
