@@ -97,37 +97,64 @@ def _lateral_speed_bound(model: TaskModel, v: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(v * v - vx * vx, 0.0))
 
 
+def _ramp(v0: np.ndarray, dv: float, steps: int, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """(car, k) the speed before step k = 0..steps-1 of a car that changes its speed by `dv` a step from
+    `v0`, clamped to [lo, hi]: the same float operations as a loop of `v = clip(v + dv)` (an
+    accumulated sum is sequential, and a clamp that holds once holds after), so the same bits."""
+    out = np.empty((v0.size, steps))
+    out[:, 0] = v0.ravel()
+    out[:, 1:] = dv
+    np.add.accumulate(out, axis=1, out=out)
+    if lo is not None:  # the first speed is the car's own, as the loop's first step takes it
+        np.maximum(out[:, 1:], lo, out=out[:, 1:])
+    if hi is not None:
+        np.minimum(out[:, 1:], hi, out=out[:, 1:])
+    return out
+
+
+def _travel(y0: np.ndarray, increments: np.ndarray) -> np.ndarray:
+    """(car, k) the position after step k = 1..steps from `y0`, adding each step's increment in turn."""
+    out = np.empty((y0.size, increments.shape[1] + 1))
+    out[:, 0] = y0.ravel()
+    out[:, 1:] = increments
+    np.add.accumulate(out, axis=1, out=out)
+    return out[:, 1:]
+
+
 def brake_safe(model: TaskModel, rear_y, rear_v, front_y, front_v) -> np.ndarray:
     """The rear car, braking at `a` from now on, stays at least a car length behind the front car
     whatever the front car does (its least progress: braking at `a` and turning at once), until the
-    rear car stops. Arrays broadcast."""
+    rear car stops. Arrays broadcast.
+
+    Computed over all steps at once (`_ramp`, `_travel`): the values of the step-by-step recurrence
+    (y += v dt, then v = max(v - a dt, 0), each car), bit for bit (tests/planning/test_safety.py)."""
     ry, rv, fy, fv = (np.array(a, dtype=float) for a in np.broadcast_arrays(rear_y, rear_v, front_y, front_v))
-    ok = fy - ry >= model.car_length + MARGIN_M
+    L = model.car_length + MARGIN_M
+    ok = fy - ry >= L
     dv = model.accel * model.dt
     steps = int(np.ceil(float(rv.max(initial=0.0)) / dv)) + 1 if rv.size else 0
-    for _ in range(steps):
-        ry = ry + rv * model.dt
-        rv = np.maximum(rv - dv, 0.0)
-        fy = fy + _lateral_speed_bound(model, fv) * model.dt
-        fv = np.maximum(fv - dv, 0.0)
-        ok &= fy - ry >= model.car_length + MARGIN_M
-    return ok
+    if steps == 0:
+        return ok
+    rear = _travel(ry, _ramp(rv, -dv, steps, lo=0.0) * model.dt)
+    front = _travel(fy, _lateral_speed_bound(model, _ramp(fv, -dv, steps, lo=0.0)) * model.dt)
+    return ok & (front - rear >= L).all(axis=1).reshape(ok.shape)
 
 
 def coast_safe(model: TaskModel, front_y, front_v, rear_y, rear_v) -> np.ndarray:
     """The front car, accelerating at `a` from now on (up to v_max), stays at least a car length ahead
-    of a rear car that keeps its speed (a participant who holds no key). Arrays broadcast."""
+    of a rear car that keeps its speed (a participant who holds no key). Arrays broadcast; all steps
+    at once, bit for bit the step-by-step recurrence (as `brake_safe`)."""
     fy, fv, ry, rv = (np.array(a, dtype=float) for a in np.broadcast_arrays(front_y, front_v, rear_y, rear_v))
-    ok = fy - ry >= model.car_length + MARGIN_M
+    L = model.car_length + MARGIN_M
+    ok = fy - ry >= L
     dv = model.accel * model.dt
     closing = rv > fv
     steps = int(np.ceil(float((rv - fv)[closing].max(initial=0.0)) / dv)) + 1 if closing.any() else 0
-    for _ in range(steps):
-        fy = fy + fv * model.dt
-        fv = np.minimum(fv + dv, model.v_max)
-        ry = ry + rv * model.dt
-        ok &= fy - ry >= model.car_length + MARGIN_M
-    return ok
+    if steps == 0:
+        return ok
+    front = _travel(fy, _ramp(fv, dv, steps, hi=model.v_max) * model.dt)
+    rear = _travel(ry, np.repeat((rv * model.dt).reshape(-1, 1), steps, axis=1))
+    return ok & (front - rear >= L).all(axis=1).reshape(ok.shape)
 
 
 def viable_safe(model: TaskModel, human: CarState, robot: CarState, response_time_s: float = REACTION_S
@@ -254,18 +281,19 @@ def observed_action(model: TaskModel, before: CarState, now: CarState) -> Action
 
 
 def contact_steps(model: TaskModel, human: CarState, human_action: Action, robot: CarState, steps: int,
-                  road_length_m: float = float("inf")) -> np.ndarray:
+                  road_length_m: float = float("inf"), robot_actions=tuple(Action)) -> np.ndarray:
     """Per robot action held (turns stop at the road's edge), the first simulation step at which the
     footprints touch while the human holds `human_action` (`steps + 1`: they stay apart; a car that
     has passed the road's end has left it and touches nothing). Scalar steps: for one human path and
-    five robot paths of a few steps they are several times faster than numpy's."""
+    five robot paths of a few steps they are several times faster than numpy's. `robot_actions`: the
+    robot actions to follow (the others are left at `steps + 1`)."""
     path, h = [], human
     for _ in range(steps):
         h = model.step(h, human_action if model.is_allowed(h, human_action) else Action.STAY)
         path.append(h)
     L, W = model.car_length + MARGIN_M, model.car_width + MARGIN_M
     first = np.full(N_ACTIONS, steps + 1)
-    for a in Action:
+    for a in robot_actions:
         r = robot
         for k, h in enumerate(path, start=1):
             r = model.step(r, a if model.is_allowed(r, a) else Action.STAY)
@@ -301,6 +329,11 @@ def proper_response(model: TaskModel, human_before: CarState | None, human: CarS
     threats = [seen]
     if human.y < robot.y and abs(human.x - robot.x) < model.car_width and seen != Action.ACCELERATE:
         threats.append(Action.ACCELERATE)  # a human behind in the band may speed up at any tick
+    # Whether a threat reaches a robot that keeps its lane and speed decides whether there is one: that
+    # one robot path first (most ticks end here), every robot action only when one does.
+    if all(contact_steps(model, human, a, robot, steps, road_length_m, (Action.STAY,))[Action.STAY] > steps
+           for a in threats):
+        return None
     per = {a: contact_steps(model, human, a, robot, steps, road_length_m) for a in threats}
     closing = [a for a in threats if per[a][Action.STAY] <= steps]
     if not closing or all(per[a][chosen] > steps for a in closing):

@@ -179,3 +179,66 @@ def test_with_safety_none_the_robot_drives_the_fixtures_optimum(protocol):
         assert d.action.label in case["optimal_robot_actions"]
         assert d.info["value"] == pytest.approx(case["value"], abs=1e-6)
         assert d.info["safety"] == "none" and d.info["safety_override"] is None
+
+
+def _brake_safe_by_steps(model, rear_y, rear_v, front_y, front_v):
+    """The recurrence `brake_safe` computes, one step at a time (its definition)."""
+    ry, rv, fy, fv = (np.array(a, dtype=float) for a in np.broadcast_arrays(rear_y, rear_v, front_y, front_v))
+    L = model.car_length + safety.MARGIN_M
+    ok = fy - ry >= L
+    dv = model.accel * model.dt
+    for _ in range(int(np.ceil(float(rv.max(initial=0.0)) / dv)) + 1 if rv.size else 0):
+        ry = ry + rv * model.dt
+        rv = np.maximum(rv - dv, 0.0)
+        vx = np.minimum(fv, model.v_lat)
+        fy = fy + np.sqrt(np.maximum(fv * fv - vx * vx, 0.0)) * model.dt
+        fv = np.maximum(fv - dv, 0.0)
+        ok &= fy - ry >= L
+    return ok
+
+
+def _coast_safe_by_steps(model, front_y, front_v, rear_y, rear_v):
+    """The recurrence `coast_safe` computes, one step at a time."""
+    fy, fv, ry, rv = (np.array(a, dtype=float) for a in np.broadcast_arrays(front_y, front_v, rear_y, rear_v))
+    L = model.car_length + safety.MARGIN_M
+    ok = fy - ry >= L
+    dv = model.accel * model.dt
+    closing = rv > fv
+    for _ in range(int(np.ceil(float((rv - fv)[closing].max(initial=0.0)) / dv)) + 1 if closing.any() else 0):
+        fy = fy + fv * model.dt
+        fv = np.minimum(fv + dv, model.v_max)
+        ry = ry + rv * model.dt
+        ok &= fy - ry >= L
+    return ok
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_brake_and_coast_over_all_steps_at_once_are_the_step_by_step_recurrence(model, seed):
+    """Bit for bit, on random gaps and speeds, speeds on the grid of a dt (0, v_max and exact
+    multiples of the speed step included) and near the decision boundary, of every shape the layer
+    passes (scalars, vectors, a (robot, human) grid)."""
+    rng = np.random.default_rng(seed)
+    dv = model.accel * model.dt
+    for shape in [(), (1,), (7,), (5, 5), (40,)]:
+        n = int(np.prod(shape)) if shape else 1
+        speeds = np.concatenate([rng.uniform(0.0, model.v_max, n), [0.0, model.v_max, 3 * dv, model.v_lat]])
+        v1 = rng.choice(speeds, n).reshape(shape)
+        v2 = rng.choice(speeds, n).reshape(shape)
+        y2 = rng.uniform(0.0, 300.0, n).reshape(shape)
+        # gaps around the stopping distance, where the answer turns
+        gap = model.car_length + rng.uniform(-1.0, 1.0, n).reshape(shape) * (1 + v1 * v1 / (2 * model.accel))
+        y1 = y2 - np.abs(gap)
+        got = safety.brake_safe(model, y1, v1, y2, v2)
+        want = _brake_safe_by_steps(model, y1, v1, y2, v2)
+        assert got.shape == want.shape and np.array_equal(got, want)
+        got = safety.coast_safe(model, y2, v2, y1, v1)
+        want = _coast_safe_by_steps(model, y2, v2, y1, v1)
+        assert got.shape == want.shape and np.array_equal(got, want)
+    # and both answers occur (the test meets the boundary)
+    y = np.linspace(0.0, 200.0, 800)
+    both = safety.brake_safe(model, 300.0 - y, 20.0, 300.0, 15.0)
+    assert both.any() and not both.all()
+    assert np.array_equal(both, _brake_safe_by_steps(model, 300.0 - y, 20.0, 300.0, 15.0))
+    ahead = safety.coast_safe(model, 300.0, 15.0, 300.0 - y, 25.0)
+    assert ahead.any() and not ahead.all()
+    assert np.array_equal(ahead, _coast_safe_by_steps(model, 300.0, 15.0, 300.0 - y, 25.0))
