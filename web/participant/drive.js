@@ -264,6 +264,7 @@ class DriveSession {
   }
 
   _showMessage(text, kind = "normal", detail = null) {
+    delete this.messageEl.dataset.reason;
     this.messageEl.replaceChildren(
       h("p", { class: "drive-message-title" }, text),
       detail ? h("p", { class: "drive-message-detail" }, detail) : null,
@@ -484,6 +485,7 @@ class DriveSession {
       case "error":
         // The close that follows decides what to do; keep the reason for debugging.
         console.warn("server error message", msg.code, msg.message);
+        this.lastErrorCode = msg.code;
         break;
       default:
         break;
@@ -598,19 +600,33 @@ class DriveSession {
         this.stopped = true;
         this.callbacks.onEnd?.("invalid");
         return;
+      case 1013: // try again later: this node has no session worker free (error "busy"), or the drive
+        // runs on another node; reconnect on the jittered back-off, so that waiting pages spread out
+        this._scheduleReconnect(this.lastErrorCode === "busy");
+        return;
       default: // network drop (1006), server failure (1011), restarts: reconnect
         this._scheduleReconnect();
     }
   }
 
-  _scheduleReconnect() {
+  _scheduleReconnect(busy = false) {
     if (this.destroyed || this.stopped || this.over) return;
     this.lost = true;
     this.paused = false;
     this.quiet = false;
+    this.lastErrorCode = null;
     this._hideCountdown();
     // The held keys are kept (keyboard events still arrive) and re-sent after the next hello.
-    if (this.everConnected) {
+    if (busy) {
+      // Not a connection problem: the server is full for the moment. Say so plainly; the page keeps trying.
+      this._hideBanner();
+      this._showMessage(
+        "Many people are driving right now",
+        "quiet",
+        "Your drive starts as soon as a place is free. Please keep this page open.",
+      );
+      this.messageEl.dataset.reason = "busy";
+    } else if (this.everConnected) {
       this._hideMessage();
       this._showBanner("Connection lost — trying to reconnect…", "warn");
     } else if (this.reconnectAttempt >= 1) {
