@@ -97,11 +97,9 @@ def test_a_socket_at_an_ended_trial_repairs_the_step_for_good(db, protocol):
     asyncio.run(asyncio.sleep(0))
 
 
-def test_the_tick_writer_stores_ticks_and_the_end_with_the_step_and_survives_a_refused_end(db, protocol):
-    """The worker's TickWriter: ticks handed over and the end reach the database together with the
-    participant's step; an end the database refuses (here: no such trial) is reported to its waiter
-    and does not jam the writer for the ticks and ends after it."""
-    from server.runtime.worker import TickWriter
+def _scripted_trial(db, protocol):
+    """A participant at their first trial, the trial begun, and the scripted drive of it (not stored):
+    (participant id, trial row, result, ticks)."""
     from tests.db.scripted import run_scripted
 
     pid, _ = _at_trial(db, protocol)
@@ -110,6 +108,16 @@ def test_the_tick_writer_stores_ticks_and_the_end_with_the_step_and_survives_a_r
         trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
         spec = flow.current_spec(p)
     result, ticks = run_scripted(protocol, spec)
+    return pid, trial, result, ticks
+
+
+def test_the_tick_writer_stores_ticks_and_the_end_with_the_step_and_survives_a_refused_end(db, protocol):
+    """The worker's TickWriter: ticks handed over and the end reach the database together with the
+    participant's step; an end the database refuses (here: no such trial) is reported to its waiter
+    and does not jam the writer for the ticks and ends after it."""
+    from server.runtime.worker import TickWriter
+
+    pid, trial, result, ticks = _scripted_trial(db, protocol)
     writer = TickWriter(db, every_s=0.2)
     try:
         for tick in ticks[:5]:
@@ -137,15 +145,9 @@ def test_the_store_is_bounded_by_the_writers_progress_not_by_wall_time(db, proto
     import time
 
     from server.runtime.worker import StoreProgress, TickWriter
-    from tests.db.scripted import run_scripted
     from tests.faults.harness import DatabaseLock
 
-    pid, _ = _at_trial(db, protocol)
-    with db.session() as s:
-        p = s.get(Participant, pid)
-        trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
-        spec = flow.current_spec(p)
-    _, ticks = run_scripted(protocol, spec)
+    _, trial, _, ticks = _scripted_trial(db, protocol)
     writer = TickWriter(db, every_s=0.05)
     try:
         store = StoreProgress(writer, dt_s=0.2, bound_s=2.0, backlog_ticks=len(ticks))
@@ -180,14 +182,8 @@ def test_the_tick_writers_core_batches_store_every_tick_exactly_once(db, protoco
     """The writer's tick-only batches (Core statements, no ORM session) store every tick as the ORM
     path would: each tick once, values as handed over, a batch handed over twice stored once."""
     from server.runtime.worker import TickWriter
-    from tests.db.scripted import run_scripted
 
-    pid, _ = _at_trial(db, protocol)
-    with db.session() as s:
-        p = s.get(Participant, pid)
-        trial = flow.begin_trial(s, p, planner_mode="exact", world="kinematic")
-        spec = flow.current_spec(p)
-    result, ticks = run_scripted(protocol, spec)
+    _, trial, result, ticks = _scripted_trial(db, protocol)
     writer = TickWriter(db, every_s=0.05)
     try:
         half = max(len(ticks) // 2, 1)  # the scripted drive's length depends on the drawn trial
