@@ -43,6 +43,7 @@ from sqlalchemy.orm import Session
 
 from server.bots.drivers import DRIVERS, HumanDriver, make_driver
 from server.bots.keys import keys_for
+from server.bots.population import Population
 from server.bots.response import Answers, ResponseModel, TrackPoint, demographics
 from server.db import Database, queries
 from server.db.models import Participant
@@ -161,16 +162,32 @@ def assign(humans: list[HumanSpec], participants: int) -> list[HumanSpec]:
     return [humans[k % len(humans)] for k in range(participants)]
 
 
+def population_humans(population: Population, seed: int, numbers) -> list[HumanSpec]:
+    """The driver of each virtual participant `number` of a study with seed `seed`, drawn from `population`
+    (its own stream per participant: server/bots/population.py)."""
+    return [HumanSpec(*population.draw(seed, number)) for number in numbers]
+
+
+def recorded_params(human: HumanSpec) -> dict:
+    """What a virtual participant's row records of its driver: the model and the parameters set or drawn."""
+    return {"model": human.model, **{k: v for k, v in sorted(human.params.items()) if v is not None}}
+
+
 def prepare(db: Database, protocol: Protocol | None, *, participants: int,
-            human: HumanSpec | list[HumanSpec], world: str, seed: int,
-            study_id: int | None = None) -> tuple[int, list[int]]:
+            human: HumanSpec | list[HumanSpec] | None, world: str, seed: int,
+            study_id: int | None = None, population: Population | None = None) -> tuple[int, list[int]]:
     """Create the study (or take `study_id`) and its virtual participants; their ids, in order.
-    With several human models, participant k of this run gets model k mod n (`assign`)."""
+    With several human models, participant k of this run gets model k mod n (`assign`); with a
+    `population`, participant number k of the study draws its own model and parameters from it (the
+    numbers go on where an existing study's participants end). Each row records its driver
+    (`human_params`); `humans_of` reads them back."""
+    if (population is None) == (human is None):
+        raise VirtualStudyError("give either human models or a population")
     if participants < 1:
         raise VirtualStudyError("--participants must be at least 1")
     if world not in WORLDS:
         raise VirtualStudyError(f"--world must be one of {', '.join(WORLDS)}")
-    humans = humans_list(human)
+    humans = humans_list(human) if population is None else []
     for h in humans:
         if h.model not in DRIVERS:
             raise VirtualStudyError(f"unknown human model {h.model!r}; expected one of {', '.join(DRIVERS)}")
@@ -179,11 +196,14 @@ def prepare(db: Database, protocol: Protocol | None, *, participants: int,
             if protocol is None:
                 raise VirtualStudyError("a new study needs a protocol")
             # closed: a virtual study takes no people through its link
-            reflexes = {bool(h.params.get("reflex")) for h in humans}
-            reflex = "reflex mixed" if len(reflexes) > 1 else ("reflex on" if reflexes.pop() else "reflex off")
-            models = ",".join(dict.fromkeys(h.model for h in humans))
-            study = queries.create_study(s, protocol, seed=seed, status="closed",
-                                         name=f"virtual study (seed {seed}, {models}, {reflex})")
+            if population is None:
+                reflexes = {bool(h.params.get("reflex")) for h in humans}
+                reflex = "reflex mixed" if len(reflexes) > 1 else ("reflex on" if reflexes.pop() else "reflex off")
+                models = ",".join(dict.fromkeys(h.model for h in humans))
+                name = f"virtual study (seed {seed}, {models}, {reflex})"
+            else:
+                name = f"virtual study (seed {seed}, population {population.name})"
+            study = queries.create_study(s, protocol, seed=seed, status="closed", name=name[:200])
             first = 0
         else:
             study = queries.study_by_id(s, study_id)
@@ -191,19 +211,32 @@ def prepare(db: Database, protocol: Protocol | None, *, participants: int,
                 raise VirtualStudyError(f"no study with id {study_id}")
             first = s.scalar(select(func.count()).select_from(Participant)
                              .where(Participant.study_id == study.id)) or 0
+        numbers = range(first, first + participants)
+        drivers = assign(humans, participants) if population is None else population_humans(population, seed, numbers)
         ids = []
-        for number, human in zip(range(first, first + participants), assign(humans, participants), strict=True):
+        for number, human in zip(numbers, drivers, strict=True):
             public_id = participant_public_id(seed, human, world, number)
             if queries.participant_by_public_id(s, public_id) is not None:
                 raise VirtualStudyError(
                     f"this database already holds virtual participant {number} of seed {seed} with this human "
                     f"model and world; use another --seed or --db")
             p = queries.create_participant(s, study, label=f"virtual:{human.model}", simulated=True,
-                                           human_alpha=human.alpha)
+                                           human_alpha=human.alpha, human_params=recorded_params(human))
             p.public_id = public_id
             s.flush()
             ids.append(p.id)
         return study.id, ids
+
+
+def humans_of(db: Database, participant_ids: list[int]) -> list[HumanSpec]:
+    """The driver each virtual participant's row records (`prepare`), in the order of `participant_ids`."""
+    with db.session() as s:
+        rows = {p.id: p for p in s.scalars(select(Participant).where(Participant.id.in_(participant_ids)))}
+        out = []
+        for pid in participant_ids:
+            recorded = json.loads(rows[pid].human_params)
+            out.append(HumanSpec(recorded.pop("model"), recorded))
+        return out
 
 
 # --- one participant, in parts the local workers and the Ray tasks share -------------------------
@@ -438,6 +471,7 @@ class VirtualStudyResult:
     participant_models: list[str] = field(default_factory=list)
     engine: str = "local"
     store_seconds: float = 0.0  # ray: the main process's time storing the shards [s]
+    population: dict | None = None  # the population drawn from: {"name", "hash"} (None: --human)
 
     @property
     def trials_per_s(self) -> float:
@@ -466,7 +500,7 @@ def ray_engine():
 
 
 def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: int,
-                      human: HumanSpec | list[HumanSpec],
+                      human: HumanSpec | list[HumanSpec] | None = None, population: Population | None = None,
                       world: str = "sumo", seed: int = 0, jobs: int | None = None, study_id: int | None = None,
                       response: ResponseModel | None = None,
                       on_progress: Callable[[int, int], None] | None = None,
@@ -477,14 +511,17 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
     returning shards that this process stores; server/bots/virtual_ray.py), on a local Ray with
     `jobs` CPUs, the cluster at `address`, or the Ray this process is already connected to.
     `on_progress(done, total)` is called in this process after every trial (total counts trials).
-    `human`: one model, or a list: participant k of the run gets model k mod n (`assign`).
+    `human`: one model, or a list: participant k of the run gets model k mod n (`assign`); or
+    `population`: each participant draws its own model and parameters from it (`prepare`).
     """
     if engine not in ENGINES:
         raise VirtualStudyError(f"--engine must be one of {', '.join(ENGINES)}")
     if address is not None and engine != "ray":
         raise VirtualStudyError("--address is the address of a Ray cluster: it needs --engine ray")
     jobs = max(1, min(int(jobs or os.cpu_count() or 1), participants))
-    humans = humans_list(human)
+    if (population is None) == (human is None):
+        raise VirtualStudyError("give either --human (with its parameters) or --population")
+    humans = humans_list(human) if population is None else []
     proto_for_params = protocol or _study_protocol(db_url, study_id)
     params = [h.make(proto_for_params).params() for h in humans]  # refuses bad ones early
     # Ray is reached before the database is touched: a Ray that cannot be had leaves no participant behind
@@ -493,9 +530,9 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
         db = Database(db_url)
         try:
             db.upgrade()
-            sid, ids = prepare(db, protocol, participants=participants, human=humans, world=world, seed=seed,
-                               study_id=study_id)
-            assigned = assign(humans, len(ids))
+            sid, ids = prepare(db, protocol, participants=participants, human=humans or None, world=world,
+                               seed=seed, study_id=study_id, population=population)
+            assigned = humans_of(db, ids)  # what each row records: the assigned model or its draw
             with db.session() as s:
                 per_participant = len(flow.schedule(s.get(Participant, ids[0])))
         finally:
@@ -519,8 +556,10 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
         outcomes.update(summary["outcomes"])
     return VirtualStudyResult(study_id=sid, participant_ids=ids, trials=sum(outcomes.values()),
                               outcomes=dict(outcomes), seconds=seconds, jobs=jobs,
-                              cpu_seconds=sum(x["cpu_s"] for x in summaries), human_params=params[0],
+                              cpu_seconds=sum(x["cpu_s"] for x in summaries), human_params=params[0] if params else {},
                               humans=[{"model": h.model, "params": p} for h, p in zip(humans, params, strict=True)],
+                              population=None if population is None else {"name": population.name,
+                                                                          "hash": population.hash},
                               participant_models=[h.model for h in assigned],
                               engine=engine, store_seconds=store_seconds)
 

@@ -173,10 +173,20 @@ def bot(
         raise typer.Exit(1)
 
 
+VirtualHumanOpt = Annotated[str | None, typer.Option(
+    "--human", help="driver model: collaborative (the default), selfish, gap, keep (or merge); a comma-separated "
+                    "list is cycled through the participants (participant k gets model k mod n, in the order given)",
+    show_default=False)]
+
+
 @app.command("virtual-study")
 def virtual_study(
     participants: Annotated[int, typer.Option(min=1, help="simulated participants")],
-    human: HumanOpt = "collaborative",
+    human: VirtualHumanOpt = None,
+    population: Annotated[Path | None, typer.Option(
+        help="population file (TOML): each participant draws its driver model and parameters from it, instead of "
+             "--human and its parameters (docs/bots.md; an example: study_protocol/populations/example.toml)")
+    ] = None,
     world: Annotated[str, typer.Option(help="sumo (the study's world) or kinematic (the pure model, fast)")] = "sumo",
     seed: Annotated[int, typer.Option(help="the study seed; the same seed gives the same study")] = 0,
     db: Annotated[str | None, typer.Option(help="database URL (env MERGE_STUDY_DB_URL); "
@@ -209,9 +219,24 @@ def virtual_study(
         except VirtualStudyError as exc:
             raise _fail(str(exc)) from None
 
-    humans = _humans(human, delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon,
-                     min_gap_m=min_gap_m, signal_s=signal_s, min_speed_mps=min_speed_mps,
-                     reflex=reflex_value(reflex), reflex_ttc_s=reflex_ttc_s)
+    model_params = dict(delay_s=delay_s, noise=noise, selfishness=selfishness, horizon=horizon, min_gap_m=min_gap_m,
+                        signal_s=signal_s, min_speed_mps=min_speed_mps, reflex=reflex_value(reflex),
+                        reflex_ttc_s=reflex_ttc_s)
+    pop = None
+    if population is not None:
+        from server.bots.population import PopulationError, load_population
+
+        given = [k for k, v in model_params.items() if v is not None]
+        if human is not None or given:
+            options = ", ".join(["--human"] * (human is not None) + ["--" + k.replace("_", "-") for k in given])
+            raise _fail(f"--population gives each participant's driver model and parameters: drop {options}")
+        try:
+            pop = load_population(population)
+        except PopulationError as exc:
+            raise _fail(str(exc)) from None
+        humans = []
+    else:
+        humans = _humans(human or "collaborative", **model_params)
     if world not in ("sumo", "kinematic"):
         raise _fail("--world must be sumo or kinematic")
     if study is not None and (protocol is not None or safety is not None):
@@ -223,10 +248,11 @@ def virtual_study(
 
     db_url = _url(db)
     jobs = jobs or os.cpu_count() or 1
-    human_names = ",".join(h.model for h in humans)
+    human_names = ",".join(h.model for h in humans) if pop is None else f"population {pop.name}"
 
     def run(on_progress):
-        return run_virtual_study(db_url, proto, participants=participants, human=humans, world=world,
+        return run_virtual_study(db_url, proto, participants=participants, human=humans or None,
+                                 population=pop, world=world,
                                  seed=seed, jobs=jobs, study_id=study, on_progress=on_progress,
                                  engine=engine.value, address=address)
 
@@ -249,8 +275,13 @@ def virtual_study(
     analyse = report_command(db=db_url, study_id=result.study_id, include_simulated=True, out="report")
     # one model: "human" and "params" as before; several: "human" lists them and "humans" holds each
     # model's parameters; "participant_models" is the model of each participant, in order
-    which = ({"human": humans[0].model, "params": result.human_params} if len(humans) == 1
-             else {"human": human_names, "humans": result.humans})
+    # with a population: its name, file and hash; each participant's draw is in its row (human_params)
+    if pop is not None:
+        which = {"population": {"name": pop.name, "file": str(population), "hash": pop.hash}}
+    elif len(humans) == 1:
+        which = {"human": humans[0].model, "params": result.human_params}
+    else:
+        which = {"human": human_names, "humans": result.humans}
     typer.echo(json.dumps({"db": db_url.rsplit("@", 1)[-1], **which, "world": world, "seed": seed,
                            **result.as_dict(), "participant_models": result.participant_models,
                            "report_command": analyse}))

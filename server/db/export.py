@@ -126,6 +126,9 @@ TABLES: dict[str, tuple[Col, ...]] = {
         _c("human_alpha", "float", "", "a simulated participant's own selfishness: the weight its driver model "
            "puts on its own reward (the collaborative model's alpha, the truth the robot's estimate is held to); "
            "empty for people and other models"),
+        _c("human_params", "string", "", "a simulated participant's driver model and its parameters as a JSON "
+           "object (`model` and each parameter the run set or its population drew; the others are the model's "
+           "defaults); empty for people"),
         _c("gender", "string", "", "self-reported gender, as answered (empty if not answered)"),
         _c("age", "integer", "years", "self-reported age"),
         _c("driving_licence", "boolean", "", "self-reported: holds a driving licence"),
@@ -468,7 +471,8 @@ def _participant_rows(conn: Connection, where) -> Iterable[dict]:
     for r in _mappings(conn.execute(q)):
         yield {
             "participant_id": r.public_id, "study_id": r.study_id, "label": r.label, "external_id": r.external_id,
-            "simulated": r.simulated, "pilot": r.pilot, "human_alpha": r.human_alpha, "gender": r.gender, "age": r.age,
+            "simulated": r.simulated, "pilot": r.pilot, "human_alpha": r.human_alpha,
+            "human_params": r.human_params, "gender": r.gender, "age": r.age,
             "driving_licence": r.driving_licence,
             "consent_at": r.consent_at, "step": r.step, "current_trial_index": r.current_trial_index,
             "completed": r.completed_at is not None or r.step == "done", "completed_at": r.completed_at,

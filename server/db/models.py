@@ -157,6 +157,9 @@ class Participant(Base):
     data_deleted_at: Mapped[datetime | None] = mapped_column(UTCDateTime)  # their data were deleted (see deletions)
     # A simulated participant's own selfishness (the collaborative driver model's alpha); NULL otherwise.
     human_alpha: Mapped[float | None] = mapped_column(Double)
+    # A simulated participant's driver model parameters as set or drawn (JSON object, server/bots/virtual.py;
+    # a population's draw: server/bots/population.py); NULL for people and for bots through the server.
+    human_params: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     last_seen_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     # The participant's view in a design with the view between participants (study_protocol.schedule.

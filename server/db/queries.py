@@ -170,12 +170,15 @@ def set_study_status(s: Session, study: Study, status: str) -> Study:
 # --- participants ------------------------------------------------------------------------------
 def create_participant(s: Session, study: Study, *, label: str | None = None, external_id: str | None = None,
                        simulated: bool = False, pilot: bool = False,
-                       human_alpha: float | None = None) -> Participant:
+                       human_alpha: float | None = None, human_params: dict | None = None) -> Participant:
     """A new participant with a fresh public id and access token (`pilot`: the experimenter's preview;
     `human_alpha`: a simulated participant's own selfishness, its driver model's, recorded for the
-    estimate's analysis; in a design with the view between participants, their view)."""
+    estimate's analysis; `human_params`: a simulated participant's driver model parameters, stored as
+    JSON; in a design with the view between participants, their view)."""
     if human_alpha is not None and not (simulated and 0.0 <= human_alpha <= 1.0):
         raise ValueError("human_alpha is a simulated participant's selfishness, in [0, 1]")
+    if human_params is not None and not simulated:
+        raise ValueError("human_params are a simulated participant's driver model parameters")
     if external_id is not None:
         if not external_id:
             raise ValueError("external id is empty")
@@ -188,7 +191,9 @@ def create_participant(s: Session, study: Study, *, label: str | None = None, ex
         ordinal = s.scalar(select(func.count()).select_from(Participant).where(Participant.study_id == study.id))
         view = between_view(protocol, int(study.seed), int(ordinal or 0))
     p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated), pilot=bool(pilot),
-                    human_alpha=None if human_alpha is None else float(human_alpha), view=view)
+                    human_alpha=None if human_alpha is None else float(human_alpha), view=view,
+                    human_params=None if human_params is None else json.dumps(human_params, sort_keys=True,
+                                                                              allow_nan=False))
     s.add(p)
     s.flush()
     return p
