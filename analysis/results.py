@@ -120,6 +120,15 @@ def adaptive_stats(protocol: Protocol, trials: pd.DataFrame, levels: list[str]) 
     return out
 
 
+def pooled_stats(protocol: Protocol, trials: pd.DataFrame, *,
+                 compare: tuple[float, float] = PAPER_COMPARISON) -> dict:
+    """The tests over alpha on the fixed-alpha trials of every road length together: the top-level keys
+    of `compute_stats` without `by_road_length` and the adaptive comparisons (analysis/power.py runs
+    these on its replicates)."""
+    fixed = fixed_trials(trials)
+    return subset_stats(protocol, road_subsets(protocol, fixed)[0][1], alpha_levels(protocol, fixed), compare)
+
+
 def compute_stats(protocol: Protocol, trials: pd.DataFrame, *,
                   compare: tuple[float, float] = PAPER_COMPARISON) -> dict:
     """All tests on the analysed trials, pooled and per road length: the tests over alpha on the
@@ -127,7 +136,7 @@ def compute_stats(protocol: Protocol, trials: pd.DataFrame, *,
     fixed = fixed_trials(trials)
     levels = alpha_levels(protocol, fixed)
     subsets = road_subsets(protocol, fixed)
-    result = subset_stats(protocol, subsets[0][1], levels, compare)
+    result = pooled_stats(protocol, trials, compare=compare)
     result["by_road_length"] = {road: subset_stats(protocol, sub, levels, compare) for road, sub in subsets[1:]}
     adaptive = adaptive_levels(protocol, trials)
     if adaptive:

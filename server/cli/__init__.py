@@ -29,6 +29,7 @@ def _register() -> None:
         bot_cmd,
         db_cmd,
         plan_cmd,
+        power_cmd,
         replay_cmd,
         serve_cmd,
         simulate_cmd,
