@@ -128,7 +128,8 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "empty for people and other models"),
         _c("human_params", "string", "", "a simulated participant's driver model and its parameters as a JSON "
            "object (`model` and each parameter the run set or its population drew; the others are the model's "
-           "defaults); empty for people"),
+           "defaults); empty for people, for session bots through the server (merge-study bot) and for rows stored "
+           "before it was recorded"),
         _c("gender", "string", "", "self-reported gender, as answered (empty if not answered)"),
         _c("age", "integer", "years", "self-reported age"),
         _c("driving_licence", "boolean", "", "self-reported: holds a driving licence"),
