@@ -7,9 +7,9 @@ while N is at most the pool's size (with replacement above it: a participant dra
 two participants, each with its own trials; the command's default pool is twice the largest N, so
 that no replicate reuses a participant: an identical participant twice is two perfectly correlated
 sets of trials, which the report's trial-level tests take for independent ones and which inflates
-their false positives, measured: 17 % instead of 5 % at N = 12 drawn with replacement from 12), and the
-report's own
-pooled tests are run on their trials (`analysis.results.pooled_stats`, the code behind stats.json);
+their false positives, measured: 17 % instead of 5 % at N = 12 drawn with replacement from 12), and
+the report's own pooled tests are run on their trials (`analysis.results.pooled_stats`, the code
+behind stats.json);
 the power of a test at N is the share of replicates in which it gave p < `level`, with a 95 %
 Clopper-Pearson interval (statsmodels). What it powers is therefore what the report will compute.
 
@@ -77,9 +77,19 @@ def replicate_p_values(protocol: Protocol, trials: pd.DataFrame, n: int, seed: i
     return out
 
 
-def _job(args) -> tuple[int, int, dict]:
-    protocol, trials, n, r, seed, null, compare = args
-    return n, r, replicate_p_values(protocol, trials, n, seed, null=null, compare=compare)
+_POOL: tuple | None = None  # (protocol, trials, null, compare) of this process's replicates
+
+
+def _set_pool(protocol: Protocol, trials: pd.DataFrame, null: bool, compare: tuple[float, float]) -> None:
+    """Hand the pool to a process once (a worker's initializer, or this process), not with every replicate."""
+    global _POOL
+    _POOL = (protocol, trials, null, compare)
+
+
+def _job(job: tuple[int, int]) -> tuple[int, dict]:
+    n, seed = job
+    protocol, trials, null, compare = _POOL
+    return n, replicate_p_values(protocol, trials, n, seed, null=null, compare=compare)
 
 
 @dataclass
@@ -127,20 +137,21 @@ def power(protocol: Protocol, trials: pd.DataFrame, sizes: list[int], *, replica
     pool = int(trials["participant_id"].nunique())
     if pool == 0:
         raise ValueError("the pool has no analysed participant")
-    seeds = {(n, r): int(np.random.SeedSequence([int(seed), n, r]).generate_state(1)[0])
-             for n in sizes for r in range(replicates)}
-    jobs_args = [(protocol, trials, n, r, seeds[(n, r)], null, compare) for n in sizes for r in range(replicates)]
+    work = [(n, int(np.random.SeedSequence([int(seed), n, r]).generate_state(1)[0]))
+            for n in sizes for r in range(replicates)]
+    pool_args = (protocol, trials, null, compare)
     if jobs > 1:
-        with ProcessPoolExecutor(jobs) as ex:
-            results = list(ex.map(_job, jobs_args, chunksize=max(1, len(jobs_args) // (8 * jobs))))
+        with ProcessPoolExecutor(jobs, initializer=_set_pool, initargs=pool_args) as ex:
+            results = list(ex.map(_job, work, chunksize=max(1, len(work) // (8 * jobs))))
     else:
-        results = [_job(a) for a in jobs_args]
-    keys = sorted({k for _, _, ps in results for k in ps})
+        _set_pool(*pool_args)
+        results = [_job(job) for job in work]
+    keys = sorted({k for _, ps in results for k in ps})
     out = PowerResult(sizes=sizes, replicates=replicates, level=level, null=null, pool_participants=pool)
     for key in keys:
         out.tests[key] = {}
         for n in sizes:
-            ps = [res.get(key) for m, _, res in results if m == n]
+            ps = [res.get(key) for m, res in results if m == n]
             sig = sum(1 for p in ps if p is not None and p < level)
             lo, hi = proportion_confint(sig, replicates, alpha=0.05, method="beta")
             out.tests[key][n] = {"power": sig / replicates, "ci_low": float(lo), "ci_high": float(hi),
@@ -148,17 +159,15 @@ def power(protocol: Protocol, trials: pd.DataFrame, sizes: list[int], *, replica
     return out
 
 
-def plot(result: PowerResult, path: Path, keys: list[str] | None = None) -> Path:
+def plot(result: PowerResult, path: Path) -> Path:
     """Power against N per test (with the 95 % intervals) and the target line, as a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = keys or list(result.tests)
     fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=110)
-    for key in keys:
-        per = result.tests[key]
+    for key, per in result.tests.items():
         y = [per[n]["power"] for n in result.sizes]
         lo = [per[n]["power"] - per[n]["ci_low"] for n in result.sizes]
         hi = [per[n]["ci_high"] - per[n]["power"] for n in result.sizes]

@@ -163,9 +163,6 @@ class Choice(BaseModel):
         p = None if self.weights is None else np.asarray(self.weights, float) / sum(self.weights)
         return self.values[int(rng.choice(len(self.values), p=p))]
 
-    def describe(self) -> str:
-        return json.dumps(self.model_dump(exclude_none=True))
-
 
 Dist = Annotated[Uniform | Normal | LogNormal | Beta | Choice, Field(discriminator="dist")]
 _DIST = TypeAdapter(Dist)
@@ -227,7 +224,7 @@ class Population(BaseModel):
 
 def _check_against_models(pop: Population) -> None:
     """Every model exists, every parameter is one of its own, and what a distribution can reach is a
-    value the model takes (checked at the ends of its reach, finite ones, and at a typical draw)."""
+    value the model takes (checked at both ends of its reach; an open end is tried far out, at 1e9)."""
     from server.bots.drivers import DRIVERS, make_driver, parameters_of
     from server.sim.model import TaskModel
     from study_protocol import load_protocol
@@ -243,8 +240,7 @@ def _check_against_models(pop: Population) -> None:
             raise PopulationError(f"{where}: no parameter {', '.join(unknown)}; it takes {', '.join(names)}")
         defaults = make_driver(comp.name, model).params()
         for name, spec in comp.params.items():
-            if isinstance(spec, _Dist) and isinstance(defaults.get(name), (bool, int)) \
-                    and not isinstance(defaults.get(name), float):
+            if isinstance(spec, _Dist) and isinstance(defaults.get(name), int):  # bool is an int too
                 raise PopulationError(f"{where}: {name} is a whole number or true/false: give a value or a "
                                       f"choice, not a {spec.dist} distribution")
             if isinstance(spec, Choice):
