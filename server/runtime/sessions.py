@@ -288,14 +288,17 @@ class SessionManager:
         stores it as aborted with `reason`, and the socket closes with CLOSE_WITHDRAWN. Returns
         whether the trial was stored before STOP_WAIT_S (False: nothing was running, or the worker
         did not answer in time)."""
-        lt = self.live.get(participant_id)
-        if lt is None:
-            return False
-        lt.stop_close = (CLOSE_WITHDRAWN, "withdrawn")
-        if lt.grace_task is not None:
-            lt.grace_task.cancel()
-        lt.worker.send(m.Abort(reason))
-        try:
+        # The participant's lock: a socket being attached (its trial begun, a worker being acquired) has
+        # registered its trial before this looks, so the stop reaches it instead of missing it.
+        async with self._lock(participant_id):
+            lt = self.live.get(participant_id)
+            if lt is None:
+                return False
+            lt.stop_close = (CLOSE_WITHDRAWN, "withdrawn")
+            if lt.grace_task is not None:
+                lt.grace_task.cancel()
+            lt.worker.send(m.Abort(reason))
+        try:  # not under the lock: the trial's end takes it
             await asyncio.wait_for(lt.ended.wait(), STOP_WAIT_S)
         except TimeoutError:
             log.error("trial %s: the worker did not store the stop within %.0f s", lt.trial_id, STOP_WAIT_S)
