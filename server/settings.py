@@ -26,6 +26,9 @@ Fields:
 - ``monitor_token``: a monitor that sends it in ``X-Monitor-Token`` may read ``/api/ops/status``
   and ``/api/ops/timing`` and reset the timing without an experimenter's login
   (``MERGE_STUDY_MONITOR_TOKEN``; default '' = only logged-in experimenters).
+- ``jobs_nice``: the niceness of the admin page's planning jobs (power curve, participants' fit:
+  server/api/admin/planning.py), ``MERGE_STUDY_JOBS_NICE``; default 10, below the drives; 0 runs them
+  at the server's own priority.
 - ``api_docs``: who gets ``/docs``, ``/redoc`` and ``/openapi.json``: ``admin`` (default: logged-in
   experimenters), ``public`` (anyone: for development) or ``off``.
 
@@ -77,6 +80,7 @@ class Settings(BaseSettings):
     worker_start: Literal["forkserver", "spawn"] = Field(
         "forkserver", description="how session workers start: forked from a fork server, or spawned")
     public_url: str = ""
+    jobs_nice: int = Field(10, ge=0, le=19, description="niceness of the admin page's planning jobs")
     forwarded_allow_ips: str = Field("", description="proxies whose X-Forwarded-* headers are believed")
     api_docs: Literal["admin", "public", "off"] = "admin"
     monitor_token: str = Field("", description="X-Monitor-Token for /api/ops/* ('' = experimenters only)")

@@ -97,6 +97,7 @@ def create_app(settings: Settings | None = None, *, world: str = "sumo", announc
         try:
             yield
         finally:
+            await asyncio.to_thread(app.state.admin.jobs.close)  # the admin page's planning jobs
             await sessions.close()
             await pool.close()
             if heartbeat is not None:

@@ -35,6 +35,8 @@ times, then refused):
 - `beta`: `a`, `b` (> 0), on [0, 1], optionally scaled to [`low`, `high`];
 - `choice`: `values` (a list), optional `weights` (same length, >= 0, not all 0).
 A parameter not named takes the model's default; `reflex` defaults to on, as in every virtual study.
+A fitted file (`merge-study calibrate`, server/bots/calibrate.py) also carries a `[calibration]` table:
+the record of its fit, not drawn from and not part of the population's hash.
 A value the driver model refuses (e.g. a noise above 1) is refused when the file is read, by checking
 the bounds the distribution can reach, and again at the draw.
 """
@@ -202,11 +204,16 @@ class Population(BaseModel):
     name: str = Field(min_length=1, max_length=100)
     description: str = ""
     model: list[Component] = Field(min_length=1)
+    # what `merge-study calibrate` recorded of the fit that made this file (server/bots/calibrate.py);
+    # not part of what is drawn, nor of the hash
+    calibration: dict[str, Any] | None = None
 
     @property
     def hash(self) -> str:
-        """SHA-256 of the population's canonical JSON: what a run records to say which one it drew from."""
-        return hashlib.sha256(json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+        """SHA-256 of the population's canonical JSON (without its calibration record): what a run records
+        to say which one it drew from."""
+        data = self.model_dump(mode="json", exclude={"calibration"})
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
     def draw(self, seed: int, number: int) -> tuple[str, dict[str, Any]]:
         """Virtual participant `number`'s driver model and parameters (only those the file names,

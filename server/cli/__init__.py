@@ -27,6 +27,7 @@ def _register() -> None:
         admin_cmd,
         analysis_cmd,
         bot_cmd,
+        calibrate_cmd,
         db_cmd,
         plan_cmd,
         power_cmd,

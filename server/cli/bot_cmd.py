@@ -104,9 +104,22 @@ def _check(humans: list, protocol) -> None:
 
 
 def _protocol(path: Path | None):
+    """A protocol TOML file (with its texts), or a protocol as a study stores it (a .json file: the
+    export's protocol_studyN.json, or what the admin page's jobs write)."""
     from study_protocol import ProtocolError, load_protocol
 
     try:
+        if path is not None and path.suffix.lower() == ".json":
+            from pydantic import ValidationError
+
+            from study_protocol.loader import protocol_from_json
+
+            try:
+                return protocol_from_json(path.read_text(encoding="utf-8"))
+            except OSError as exc:
+                raise ProtocolError(f"{path}: cannot be read: {exc}") from None
+            except (ValidationError, ValueError) as exc:
+                raise ProtocolError(f"{path}: not a stored protocol: {str(exc).splitlines()[0]}") from None
         return load_protocol(path)
     except ProtocolError as exc:
         raise _fail(str(exc)) from None

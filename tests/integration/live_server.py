@@ -50,8 +50,9 @@ class LiveServer(ServeProcess):
 
 @contextmanager
 def live_server(tmp_path: Path, *, protocol: Protocol | None = None, pool_size: int = 1, world: str = "sumo",
-                seed: int = 7, timeout_s: float = 240.0, args: tuple[str, ...] = ()):
-    """`args`: more `merge-study serve` options (e.g. ("--max-workers", "1"))."""
+                seed: int = 7, timeout_s: float = 240.0, args: tuple[str, ...] = (),
+                env: dict[str, str] | None = None):
+    """`args`: more `merge-study serve` options (e.g. ("--max-workers", "1")); `env`: more environment."""
     db_url = f"sqlite:///{tmp_path / 'study.sqlite'}"
     if protocol is not None:
         db = Database(db_url)
@@ -59,7 +60,7 @@ def live_server(tmp_path: Path, *, protocol: Protocol | None = None, pool_size: 
         with db.session() as s:
             queries.create_study(s, protocol, seed=seed, status="open")
         db.dispose()
-    server = LiveServer(tmp_path, db_url, pool_size=pool_size, world=world, args=args).launch()
+    server = LiveServer(tmp_path, db_url, pool_size=pool_size, world=world, args=args, env=env).launch()
     try:
         yield server.wait_ready(timeout_s)
     finally:

@@ -13,7 +13,7 @@ import sys
 
 from fastapi import APIRouter, FastAPI
 
-from server.api.admin import auth, dashboard, data, links, live, pages, rights, studies, trials
+from server.api.admin import auth, dashboard, data, links, live, pages, planning, rights, studies, trials
 from server.api.admin.context import AdminContext
 from server.api.admin.limits import DbLoginLimiter
 from server.db import Database, queries
@@ -25,7 +25,7 @@ FIRST_RUN_HINT = ("No admin account yet: create one with `merge-study admin crea
                   "(then log in at /admin)")  # {db}: the server's database (command_url)
 
 router = APIRouter()
-for _module in (pages, auth, studies, links, dashboard, live, trials, data, rights):
+for _module in (pages, auth, studies, links, dashboard, live, trials, data, rights, planning):
     if hasattr(_module, "public"):
         router.include_router(_module.public)
     router.include_router(_module.router)
@@ -37,6 +37,7 @@ def install(app: FastAPI, settings: Settings) -> None:
         app.state.admin = AdminContext(settings, limiter=DbLoginLimiter(lambda: app.state.db))
     else:
         app.state.admin = AdminContext(settings)
+    app.state.admin.jobs.nice = settings.jobs_nice
     app.include_router(router)
 
 

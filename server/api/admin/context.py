@@ -13,6 +13,7 @@ from server.auth import LoginLimiter, SessionSigner
 
 if TYPE_CHECKING:
     from server.api.admin.limits import DbLoginLimiter
+    from server.api.admin.planning import Jobs
 from server.settings import Settings
 
 
@@ -20,6 +21,7 @@ from server.settings import Settings
 class AdminContext:
     settings: Settings
     limiter: LoginLimiter | DbLoginLimiter = field(default_factory=LoginLimiter)  # DbLoginLimiter: PostgreSQL
+    jobs: Jobs = field(default_factory=lambda: _jobs())  # the planning jobs (power, fit) of this node
     _signer: SessionSigner | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -42,6 +44,12 @@ class AdminContext:
         if self.settings.public_url:
             origins.add(_origin(self.settings.public_url))
         return origins
+
+
+def _jobs():
+    from server.api.admin.planning import Jobs
+
+    return Jobs()
 
 
 def _origin(url: str) -> str:

@@ -4,6 +4,7 @@
 
 import { get, post } from "../api.js";
 import { ago, badge, errorBox, fill, h, num, poll, shortId, table, th, when } from "../dom.js";
+import { planning } from "./planning.js";
 
 const REFRESH_MS = 5000;
 
@@ -284,6 +285,7 @@ export function render(root, [id]) {
       fill(pilotLink, e.message);
     }
   });
+  const plan = planning(id);
   root.append(
     h(
       "div",
@@ -295,6 +297,7 @@ export function render(root, [id]) {
     ),
     deleteBox,
     body,
+    plan.el,
   );
   async function load() {
     try {
@@ -333,6 +336,7 @@ export function render(root, [id]) {
       );
       updated.textContent = `updated ${when(new Date().toISOString(), true)}, every ${REFRESH_MS / 1000} s`;
       first = false;
+      await plan.load().catch((e) => { updated.textContent += ` (planning: ${e.message})`; });
     } catch (e) {
       if (first) fill(body, errorBox(e));
       else updated.textContent = `not updated: ${e.message}`;
