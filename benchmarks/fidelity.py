@@ -102,7 +102,7 @@ def _participant(args: tuple[Run, int, int]) -> list[dict]:
     from server.runtime.headless import robot_could_avoid
     from server.sim.attribution import rule_breaches
     from server.sim.model import TaskModel
-    from server.sim.world import make_world
+    from server.sim.worlds import make_world
     from study_protocol import load_protocol
     from study_protocol.schedule import schedule_for
 

@@ -38,7 +38,8 @@ from server.runtime import worker as w  # noqa: E402
 from server.runtime.keys import KeyLatch  # noqa: E402
 from server.sim.model import TaskModel  # noqa: E402
 from server.sim.trial import Trial  # noqa: E402
-from server.sim.world import HUMAN, ROBOT, make_world  # noqa: E402
+from server.sim.world import HUMAN, ROBOT  # noqa: E402
+from server.sim.worlds import make_world  # noqa: E402
 from study_protocol.schedule import schedule_for  # noqa: E402
 
 STAGES = ["keys", "estimator", "planner", "robot_other", "sumo_step_and_record", "writer_hand_over",

@@ -314,7 +314,7 @@ _STATE: dict = {}
 
 def _init(protocol: Protocol, world: str) -> None:
     from server.sim.model import TaskModel
-    from server.sim.world import make_world
+    from server.sim.worlds import make_world
 
     model = TaskModel.from_protocol(protocol)
     _STATE.update(protocol=protocol, model=model, world=make_world(world, model, protocol))
@@ -322,7 +322,7 @@ def _init(protocol: Protocol, world: str) -> None:
 
 def simulate_participant(population: Population, seed: int, number: int) -> list[dict]:
     """The analysed trials of one calibration participant (in a process `_init` prepared)."""
-    from server.bots.virtual import HumanSpec, play_trial
+    from server.bots.participant import HumanSpec, play_trial
     from server.planning import make_robot
     from study_protocol.schedule import schedule_for
 
@@ -334,13 +334,24 @@ def simulate_participant(population: Population, seed: int, number: int) -> list
         if spec.practice:
             continue
         robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive)
-        result, _ = play_trial(protocol, model, spec, world, human.make(protocol), robot)
+        result, ticks = play_trial(protocol, model, spec, world, human.make(protocol), robot)
         rows.append({"seed": seed, "participant": number, "model": name, "alpha": spec.alpha,
                      "road": spec.road_length_m, "adaptive": spec.condition.adaptive is not None,
                      "collision": bool(result.collision), "human_success": bool(result.human.success),
                      "robot_success": bool(result.robot.success), "human_merge_s": result.human.merge_time_s,
-                     "robot_merge_s": result.robot.merge_time_s})
+                     "robot_merge_s": result.robot.merge_time_s, "robot_reversals": _reversals(ticks)})
     return rows
+
+
+def _reversals(ticks) -> int:
+    """The robot's lateral reversals: turns the other way than its previous turn."""
+    last, n = None, 0
+    for t in ticks:
+        if t.robot_action in ("left", "right"):
+            if last is not None and t.robot_action != last:
+                n += 1
+            last = t.robot_action
+    return n
 
 
 def _job(args: tuple[Population, int, int]) -> list[dict]:

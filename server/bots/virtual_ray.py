@@ -1,7 +1,7 @@
 """The virtual study's Ray engine (`merge-study virtual-study --engine ray`; docs/ray.md).
 
 Every simulated participant is one Ray task. The task touches no database: it simulates the
-participant's trials (`server.bots.virtual.simulate_participant`, the same parts a local worker
+participant's trials (`server.bots.participant.simulate_participant`, the same parts a local worker
 runs) and returns them as a shard; this process stores each shard as it arrives through the same
 flow the local workers use (`store_shard`), so the stored rows are the same, seed for seed. Why
 shards and not tasks writing to the database themselves, as the local workers do: a task on a
@@ -28,8 +28,8 @@ import ray
 from ray.exceptions import RayError
 from ray.util.queue import Queue
 
+from server.bots.participant import HumanSpec, Shard, VirtualStudyError, simulate_participant, store_shard
 from server.bots.response import ResponseModel
-from server.bots.virtual import HumanSpec, Shard, VirtualStudyError, simulate_participant, store_shard
 from server.db import Database
 from server.db.models import Participant
 from server.runtime import flow

@@ -138,7 +138,7 @@ def simulate_one(protocol: Protocol, *, world: str, road: float, alpha: float, s
     from server.bots.drivers import make_driver
     from server.planning import make_robot
     from server.sim.model import TaskModel
-    from server.sim.world import make_world
+    from server.sim.worlds import make_world
     from study_protocol.schedule import draw_trial
     from study_protocol.schema import Condition
 

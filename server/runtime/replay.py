@@ -43,7 +43,8 @@ from server.db.models import Tick as TickRow
 from server.sim.model import Action, TaskModel
 from server.sim.trial import Tick
 from server.sim.trial import Trial as SimTrial
-from server.sim.world import HUMAN, ROBOT, make_world
+from server.sim.world import HUMAN, ROBOT
+from server.sim.worlds import make_world
 from study_protocol.loader import protocol_from_json, protocol_hash
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol

@@ -29,7 +29,8 @@ from server.runtime import messages as m
 from server.runtime.keys import KeyLatch
 from server.sim.model import TaskModel
 from server.sim.trial import Tick, Trial
-from server.sim.world import HUMAN, ROBOT, World, make_world
+from server.sim.world import HUMAN, ROBOT, World
+from server.sim.worlds import make_world
 from study_protocol.loader import protocol_from_json, protocol_hash
 
 log = logging.getLogger("merge_study.worker")

@@ -83,15 +83,3 @@ class KinematicWorld(World):
             self._cars[agent] = None if action is None else self.model.step(car, action)
         return self._state()
 
-
-def make_world(kind: str, model: TaskModel, protocol=None) -> World:
-    """`sumo` (authoritative, libsumo) or `kinematic` (pure model)."""
-    if kind == "kinematic":
-        return KinematicWorld(model)
-    if kind == "sumo":
-        from server.sim.sumo_world import SumoWorld
-
-        if protocol is None:
-            raise ValueError("the SUMO world needs the protocol (road geometry)")
-        return SumoWorld(model, protocol)
-    raise ValueError(f"unknown world {kind!r}; expected 'sumo' or 'kinematic'")

@@ -18,7 +18,7 @@ from server.bots.population import load_population, parse_population
 from server.bots.virtual import play_trial, sub_seed
 from server.planning import make_robot
 from server.sim.model import TaskModel
-from server.sim.world import make_world
+from server.sim.worlds import make_world
 from study_protocol import load_protocol
 from study_protocol.schedule import schedule_for
 

@@ -22,7 +22,7 @@ from server.db.models import Participant
 from server.planning import make_robot
 from server.runtime import flow
 from server.sim.model import TaskModel
-from server.sim.world import make_world
+from server.sim.worlds import make_world
 from study_protocol import load_protocol
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -14,7 +14,8 @@ import pytest
 from server.planning import make_robot, plan
 from server.sim.model import Action, TaskModel
 from server.sim.trial import Trial
-from server.sim.world import HUMAN, ROBOT, make_world
+from server.sim.world import HUMAN, ROBOT
+from server.sim.worlds import make_world
 from study_protocol.schedule import TrialSpec
 
 WORLDS = ["kinematic", "sumo"]

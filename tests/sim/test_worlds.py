@@ -7,7 +7,8 @@ import pytest
 
 from server.sim.model import Action, CarState
 from server.sim.sumo_world import SumoWorld, SumoWorldError
-from server.sim.world import KinematicWorld, make_world
+from server.sim.world import KinematicWorld
+from server.sim.worlds import make_world
 
 TOL = 0.05  # [m] and [m/s]
 
