@@ -4,7 +4,6 @@ on a toy target it can reach exactly (made by the simulator itself from known pa
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import subprocess
@@ -253,10 +252,9 @@ def test_the_shipped_paper_population_is_fitted_and_says_so():
     assert record["targets"]["hash"] == load_targets(PAPER_TARGETS).hash
     assert record["template"]["hash"] == load_population(TEMPLATE).hash
     assert set(record["check_seeds"]).isdisjoint(record["seeds"])
-    # the fitted values are in the file's own distributions
-    for path, value in record["fitted"].items():
-        assert candidate(load_population(TEMPLATE), [Free(path, -1e9, 1e9)], [value]).hash == pop.hash or \
-            len(record["fitted"]) > 1
+    # the file is the template with the fitted values in their places, nothing else changed
     assert candidate(load_population(TEMPLATE), [Free(p, -1e9, 1e9) for p in record["fitted"]],
                      list(record["fitted"].values())).hash == pop.hash
-    assert json.dumps(record["figures"])  # every figure beside its target
+    targets = load_targets(PAPER_TARGETS)
+    assert set(record["figures"]) == {t.key for t in targets.target}  # every figure beside its target
+    assert all(0 <= f["fitted"] <= 1 and 0 <= f["check"] <= 1 for f in record["figures"].values())
