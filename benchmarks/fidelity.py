@@ -85,17 +85,8 @@ def grid(sets: tuple[str, ...] = SETS) -> list[Run]:
     return runs
 
 
-def _reversals(ticks) -> int:
-    last, n = None, 0
-    for t in ticks:
-        if t.robot_action in ("left", "right"):
-            if last is not None and t.robot_action != last:
-                n += 1
-            last = t.robot_action
-    return n
-
-
 def _participant(args: tuple[Run, int, int]) -> list[dict]:
+    from server.bots.calibrate import lateral_reversals
     from server.bots.drivers import make_driver
     from server.bots.virtual import play_trial
     from server.planning.robot import PlannerRobot
@@ -130,7 +121,7 @@ def _participant(args: tuple[Run, int, int]) -> list[dict]:
                 "cause": result.collision_cause, "outcome": result.outcome,
                 "robot_success": result.robot.success, "human_success": result.human.success,
                 "robot_merge_s": result.robot.merge_time_s, "human_merge_s": result.human.merge_time_s,
-                "reversals": _reversals(ticks), "calls": len(layer),
+                "reversals": lateral_reversals(ticks), "calls": len(layer),
                 "overrides": sum(bool(p["safety_override"]) for p in layer),
                 "responses": sum(p.get("safety_response") is not None for p in layer),
                 "robot_breaches": sum(b.car == "robot" for b in rule_breaches(model, ticks, rho)),

@@ -339,12 +339,13 @@ def simulate_participant(population: Population, seed: int, number: int) -> list
                      "road": spec.road_length_m, "adaptive": spec.condition.adaptive is not None,
                      "collision": bool(result.collision), "human_success": bool(result.human.success),
                      "robot_success": bool(result.robot.success), "human_merge_s": result.human.merge_time_s,
-                     "robot_merge_s": result.robot.merge_time_s, "robot_reversals": _reversals(ticks)})
+                     "robot_merge_s": result.robot.merge_time_s, "robot_reversals": lateral_reversals(ticks)})
     return rows
 
 
-def _reversals(ticks) -> int:
-    """The robot's lateral reversals: turns the other way than its previous turn."""
+def lateral_reversals(ticks) -> int:
+    """The robot's lateral reversals in a trial's ticks: turns the other way than its previous turn (the
+    paper's oscillating alpha-0 robot)."""
     last, n = None, 0
     for t in ticks:
         if t.robot_action in ("left", "right"):

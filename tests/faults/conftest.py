@@ -48,3 +48,14 @@ def pytest_sessionfinish(session, exitstatus):
     if path and harness.FIGURES:
         with open(path, "w") as f:
             json.dump(harness.FIGURES, f, indent=1)
+
+
+@pytest.fixture(params=BACKENDS)
+def db(request, new_db):
+    """A migrated, empty study database on each backend."""
+    from server.db import Database
+
+    database = Database(new_db(request.param))
+    database.upgrade()
+    yield database
+    database.dispose()

@@ -11,15 +11,6 @@ from server.db import queries as q
 from server.db.models import Event, Participant, Trial
 from server.runtime import flow
 from server.runtime.sessions import SessionManager
-from tests.faults.conftest import BACKENDS
-
-
-@pytest.fixture(params=BACKENDS)
-def db(request, new_db):
-    database = Database(new_db(request.param))
-    database.upgrade()
-    yield database
-    database.dispose()
 
 
 def _at_trial(db: Database, protocol) -> tuple[int, str]:

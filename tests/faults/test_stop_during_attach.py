@@ -7,23 +7,12 @@ from __future__ import annotations
 
 import asyncio
 
-import pytest
 from starlette.websockets import WebSocketState
 
-from server.db import Database
 from server.db import queries as q
 from server.runtime import flow
 from server.runtime import messages as m
 from server.runtime.sessions import CLOSE_WITHDRAWN, SessionManager
-from tests.faults.conftest import BACKENDS
-
-
-@pytest.fixture(params=BACKENDS)
-def db(request, new_db):
-    database = Database(new_db(request.param))
-    database.upgrade()
-    yield database
-    database.dispose()
 
 
 class _Worker:

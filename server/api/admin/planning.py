@@ -22,7 +22,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
@@ -130,14 +130,12 @@ def jobs_of(request: Request) -> Jobs:
 class PowerIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     population: str = Field(default="paper", description="paper, example, or fitted (this study's fit)")
-    sizes: list[int] = Field(default=[10, 21, 40], min_length=1, max_length=6)
+    sizes: list[Annotated[int, Field(ge=2, le=200)]] = Field(default=[10, 21, 40], min_length=1, max_length=6)
     replicates: int = Field(default=100, ge=10, le=1000)
 
     @field_validator("sizes")
     @classmethod
     def _sizes(cls, v):
-        if any(n < 2 or n > 200 for n in v):
-            raise ValueError("each size must be 2 to 200 participants")
         return sorted(set(v))
 
 
