@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from server.bots.drivers import DEFAULT_REFLEX_TTC_S, on_road, preference, reflex_action
+from server.planning.estimator import observed_actions
 from server.sim.model import N_ACTIONS, Action, CarState, TaskModel
 from server.sim.trial import Observation
 from study_protocol.schema import Protocol
@@ -86,17 +87,7 @@ def _effective(model: TaskModel, car: CarState, a: Action) -> Action:
     return a if model.is_allowed(car, a) else Action.STAY
 
 
-def _alike(model: TaskModel, car: CarState, taken: Action) -> np.ndarray:
-    """The actions that move `car` as `taken` does (an action not allowed counts as stay)."""
-    goal = model.step(car, _effective(model, car, taken))
-    out = np.zeros(N_ACTIONS, dtype=bool)
-    for a in Action:
-        nxt = model.step(car, _effective(model, car, a))
-        out[a] = all(abs(p - q) <= 1e-9 for p, q in zip(nxt, goal, strict=True))
-    return out
-
-
-def _decisions(protocol: Protocol, planner, obs: Observation, grid: np.ndarray) -> list[Action]:
+def _decisions(planner, obs: Observation, grid: np.ndarray) -> list[Action]:
     """The collaborative model's decision on `obs` for every grid value of its selfishness."""
     from server.planning import plan
     from server.planning.estimator import grid_q_values
@@ -159,7 +150,8 @@ def fit_participant(protocol: Protocol, tracks: Iterable[Track], *, participant:
         reacted: dict[tuple[int, Action], Action] = {}
         for k in acting:
             now = obs[k].me
-            alike = _alike(m, now, tr.action[k])
+            # the actions that move the car as the one taken did (the estimator's reading of motion)
+            alike = observed_actions(m, now, m.step(now, _effective(m, now, tr.action[k])))
             allowed = m.allowed(now)
             chance.append(sum(bool(alike[a]) for a in allowed) / len(allowed))
             for d in delays:
@@ -167,7 +159,7 @@ def fit_participant(protocol: Protocol, tracks: Iterable[Track], *, participant:
                 if obs[j] is None:
                     j = k
                 if j not in decided:
-                    decided[j] = _decisions(protocol, planner, obs[j], grid)
+                    decided[j] = _decisions(planner, obs[j], grid)
                 for g, action in enumerate(decided[j]):
                     if reflex:
                         key = (j, action)

@@ -28,11 +28,11 @@ def _seeds(text: str, option: str) -> list[int]:
     return seeds
 
 
-def _fit_job(args) -> dict:
+def _fit_job(args):
     from server.bots.fit import fit_participant
 
     protocol, pid, tracks, max_delay_s = args
-    return fit_participant(protocol, tracks, participant=pid, max_delay_s=max_delay_s).as_dict()
+    return fit_participant(protocol, tracks, participant=pid, max_delay_s=max_delay_s)
 
 
 def _from_db(db: str | None, study_id: int, include_simulated: bool, proto_path: Path | None, out: Path | None,
@@ -42,7 +42,7 @@ def _from_db(db: str | None, study_id: int, include_simulated: bool, proto_path:
     from concurrent.futures import ProcessPoolExecutor
 
     from server.bots.calibrate import Simulator, figure
-    from server.bots.fit import ParticipantFit, population_from_fits, tracks_from_database
+    from server.bots.fit import population_from_fits, tracks_from_database
     from server.bots.population import parse_population
     from server.cli.db_cmd import _url
     from server.db import Database, queries
@@ -70,28 +70,27 @@ def _from_db(db: str | None, study_id: int, include_simulated: bool, proto_path:
     work = [(proto, pid, t, max_delay_s) for pid, t in tracks.items()]
     if jobs > 1 and len(work) > 1:
         with ProcessPoolExecutor(min(jobs, len(work)), mp_context=mp.get_context("spawn")) as ex:
-            fits = list(ex.map(_fit_job, work))
+            objs = list(ex.map(_fit_job, work))
     else:
-        fits = [_fit_job(w) for w in work]
+        objs = [_fit_job(w) for w in work]
     typer.echo(f"{'participant':<34} {'alpha_H':>7} {'range':>11} {'delay s':>7} {'noise':>6} {'matched':>7} "
                f"{'actions':>7}")
-    for f in fits:
+    for f in (fit.as_dict() for fit in objs):
         typer.echo(f"{f['participant']:<34} {f['selfishness']:>7.3f} {f['selfishness_low']:>5.2f}-"
                    f"{f['selfishness_high']:<5.2f} {f['delay_s']:>7.2f} {f['noise']:>6.3f} {f['matched']:>7.3f} "
                    f"{f['actions']:>7}")
-    objs = [ParticipantFit(f["participant"], f["selfishness"], (f["selfishness_low"], f["selfishness_high"]),
-                           f["delay_s"], f["noise"], f["log_likelihood"], f["actions"], f["matched"]) for f in fits]
     from server.sim.model import TaskModel
 
     data = population_from_fits(objs, name=f"fitted-study-{study_id}", dt=TaskModel.from_protocol(proto).dt,
                                 max_delay_s=max_delay_s,
                                 description=f"The collaborative driver model fitted by likelihood to each of the "
-                                            f"{len(fits)} participants of study {study_id} (their alpha_H, delay and "
+                                            f"{len(objs)} participants of study {study_id} (their alpha_H, delay and "
                                             f"noise), and distributed as their estimates are.")
     population = parse_population(data, "the fitted population")
     typer.echo(json.dumps({"population": data["model"][0]["params"]}))
     record = {"method": "likelihood per participant", "source": f"study {study_id}",
-              "protocol_hash": protocol_hash(proto), "max_delay_s": max_delay_s, "participants": fits}
+              "protocol_hash": protocol_hash(proto), "max_delay_s": max_delay_s,
+              "participants": [f.as_dict() for f in objs]}
     if held_seeds:
         from server.bots.calibrate import rows_from_db
 
@@ -154,6 +153,7 @@ def calibrate(
     print the fit beside the targets. With --from-db: fit each stored participant to themself and the
     population from those. Either writes the fitted population (with the record of its fit) to --out."""
     from server.bots.calibrate import (
+        RATES,
         CalibrationError,
         check,
         load_targets,
@@ -214,6 +214,8 @@ def calibrate(
                               progress=progress)
     except CalibrationError as exc:
         raise _fail(str(exc)) from None
+    if not math.isfinite(fit.distance):
+        raise _fail("no candidate could be scored (every one was refused or had no trial to count)")
     held = None
     if held_seeds:
         typer.echo(f"checking the fitted population on seeds {','.join(map(str, held_seeds))} ...", err=True)
@@ -223,7 +225,7 @@ def calibrate(
     def pct(t, v):
         if v is None:
             return "-"
-        return f"{100 * v:.1f}" if t.measure in ("human_failure", "robot_failure", "collision") else f"{v:.2f}"
+        return f"{100 * v:.1f}" if t.measure in RATES else f"{v:.2f}"
 
     width = max(len(t.key) for t in target_set.target)
     head = f"{'target':<{width}}  {'value':>6}  {'fitted':>6}" + (f"  {'check':>6}" if held else "") + "  used"
@@ -257,7 +259,5 @@ def calibrate(
         for fig in record["figures"].values():
             for k in [k for k, v in fig.items() if v is None]:
                 del fig[k]
-        if not math.isfinite(fit.distance):
-            raise _fail("no candidate could be scored (every one was refused or had no trial to count)")
         out.write_text(population_toml(fit.population, record), encoding="utf-8")
         typer.echo(json.dumps({"population": str(out)}))

@@ -20,6 +20,7 @@ import tempfile
 import threading
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
@@ -78,7 +79,7 @@ class Jobs:
         path = None if job is None or job.state != "done" else job.folder / "fitted.toml"
         return path if path is not None and path.is_file() else None
 
-    def start(self, job: Job, argv: list[str], env: dict[str, str], read: callable) -> Job:
+    def start(self, job: Job, argv: list[str], env: dict[str, str], read: Callable[[Job], dict]) -> Job:
         with self._lock:
             old = self._jobs.get((job.study_id, job.kind))
             if old is not None and old.state == "running":
@@ -100,8 +101,9 @@ class Jobs:
         errors = [line for line in text.splitlines() if line.startswith("error: ")]
         try:
             if code != 0:
+                last = text.strip().splitlines()[-1] if text.strip() else "no output"
                 raise RuntimeError(errors[-1].removeprefix("error: ") if errors else
-                                   f"the job stopped (exit code {code}): {text.strip().splitlines()[-1:] or ''}")
+                                   f"the job stopped (exit code {code}): {last}")
             result = read(job)
         except Exception as exc:  # the job's own failure, shown on the page
             job.message, job.state = str(exc), "failed"
