@@ -1,5 +1,7 @@
 """The report: report.html (self-contained), figures/ (PNG and SVG), tables/ and stats.json.
 
+report.html is rendered from the Jinja2 templates of analysis/templates/ (autoescaped, translatable).
+
     content = build_report(study, protocol)            # tables, statistics, cross-check (no files)
     paths = write_report(study, protocol, out_dir)     # everything written; returns the paths
 """
@@ -7,13 +9,16 @@
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+import jinja2
 import numpy as np
 import pandas as pd
 
@@ -264,10 +269,9 @@ def _estimate_paths(study: AnalysedStudy) -> list[tuple[str, pd.DataFrame]]:
     return out
 
 
-def _levels_html(content: ReportContent) -> str:
+def _levels(content: ReportContent) -> dict:
     """The section of the robot's estimate: measures per alpha level (adaptive ones beside the fixed
     alphas) and, for simulated participants of known alpha_H, the estimate against the truth."""
-    parts = ["<h2 id=\"estimate\">The robot's estimate of the participant's selfishness</h2>"]
     rows = []
     for r in content.by_level.to_dict("records"):  # not iterrows: it makes a row of numbers all floats
         level = r["level"] if isinstance(r["level"], str) else f"{float(r['level']):g}"
@@ -276,20 +280,15 @@ def _levels_html(content: ReportContent) -> str:
                      _mse(r["human_merge_time_mean_s"], r["human_merge_time_se_s"], " s"),
                      _mse(r["robot_merge_time_mean_s"], r["robot_merge_time_se_s"], " s"),
                      _count(r["collision"])])
-    parts.append(_table(["α level", "trials", "human reward", "robot reward", "human merge time",
-                         "robot merge time", "collisions"], rows, cls="by-level"))
-    parts.append('<p class="note">Every analysed trial per alpha level: the fixed alphas, then the adaptive '
-                 "robots, whose alpha followed the estimate by their rule (as in the tables per selfishness "
-                 "factor). Mean ± SE over trials.</p>")
+    out = {"by_level": Table(["α level", "trials", "human reward", "robot reward", "human merge time",
+                              "robot merge time", "collisions"], rows, cls="by-level"), "versus_truth": None}
     if content.versus_truth is not None:
         rows = [[f"{r['human_alpha']:g}", _count(r["n_drives"]), f"{r['estimate_mean']:.2f}",
                  "–" if r["estimate_sd"] is None or pd.isna(r["estimate_sd"]) else f"{r['estimate_sd']:.2f}",
                  f"{100 * r['within']:.0f} %"] for r in content.versus_truth.to_dict("records")]
-        parts.append(_table(["true αH", "drives", f"mean E[αH] at {estimate.AT_S:g} s", "SD",
-                             f"within {estimate.WITHIN:g}"], rows, cls="estimate-truth"))
-        parts.append('<p class="note">Simulated participants of known selfishness (their driver model\'s '
-                     "alpha): the robot's estimate after 5 s of each drive.</p>")
-    return "".join(parts)
+        out["versus_truth"] = Table(["true αH", "drives", f"mean E[αH] at {estimate.AT_S:g} s", "SD",
+                                     f"within {estimate.WITHIN:g}"], rows, cls="estimate-truth")
+    return out
 
 
 def _meta(study: AnalysedStudy, protocol: Protocol, content: ReportContent) -> dict:
@@ -442,10 +441,13 @@ def _make_figures(study: AnalysedStudy, protocol: Protocol, content: ReportConte
 
 def write_report(study: AnalysedStudy, protocol: Protocol, out_dir: str | Path, *,
                  compare: tuple[float, float] = PAPER_COMPARISON, trajectories: list[tuple[str, int]] | None = None,
-                 level: float = SIGNIFICANCE_LEVEL, protocol_source: str = "") -> dict[str, Path]:
+                 level: float = SIGNIFICANCE_LEVEL, protocol_source: str = "",
+                 gettext: Callable[[str], str] | None = None,
+                 ngettext: Callable[[str, str, int], str] | None = None) -> dict[str, Path]:
     """Write report.html, figures/, tables/*.csv and stats.json under out_dir; return their paths.
 
-    Images left in out_dir/figures by an earlier report are removed first."""
+    Images left in out_dir/figures by an earlier report are removed first. `gettext` / `ngettext`
+    translate report.html's template text (`render_html`; default: English)."""
     out = Path(out_dir)
     (out / "tables").mkdir(parents=True, exist_ok=True)
     content = build_report(study, protocol, compare=compare, trajectories=trajectories, level=level,
@@ -488,39 +490,66 @@ def write_report(study: AnalysedStudy, protocol: Protocol, out_dir: str | Path, 
                  columns=["rule", "description", "participants", "trials"]).to_csv(paths["exclusions"], index=False)
     paths["stats"].write_text(json.dumps(_finite(content.stats), indent=2, allow_nan=False, default=_json_default)
                               + "\n", encoding="utf-8")
-    paths["report"].write_text(render_html(study, protocol, content, figs), encoding="utf-8")
+    paths["report"].write_text(render_html(study, protocol, content, figs, gettext=gettext, ngettext=ngettext),
+                               encoding="utf-8")
     return paths
 
 
 # --- HTML ------------------------------------------------------------------------------------------
+# report.html is rendered from the Jinja2 templates in analysis/templates/ (report.html.j2 and the macros
+# of _macros.html.j2); this part gives them the report's numbers as text (tables as rows of cells, the
+# sentences of analysis/text.py). Escaping is on for every template (autoescape), with html.escape's
+# entities (`&quot;`, `&#x27;`): what the data holds (a participant's id, a study's name, a label) is
+# text, never markup. The templates' own text is marked for translation (the i18n extension); the
+# gettext callables default to English (the msgid itself).
 
-_CSS = """
-body{font-family:system-ui,-apple-system,"Segoe UI",sans-serif;max-width:70rem;margin:2rem auto;padding:0 1rem;
-color:#222;line-height:1.45}
-h1{font-size:1.6rem}h2{font-size:1.25rem;margin-top:2.2rem;border-bottom:1px solid #ddd}h3{font-size:1.05rem}
-table{border-collapse:collapse;margin:.6rem 0 1rem;font-size:.88rem}
-th,td{border:1px solid #ccc;padding:.2rem .5rem;text-align:right}th{background:#f3f3f3}
-td.l,th.l{text-align:left}figure{margin:1rem 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
-figcaption{font-size:.85rem;color:#555}.note{color:#555;font-size:.9rem}.warn{color:#8a4b00}
-.figs{display:flex;flex-wrap:wrap;gap:1rem}.figs figure{flex:1 1 30rem}
-"""
+TEMPLATES = "templates"  # analysis/templates/, shipped as package data (pyproject.toml)
 
 
-def _e(s) -> str:
-    return html.escape(str(s), quote=True)
+class _Html(str):
+    """Markup the templates must not escape again (a rendered macro's output is one already)."""
+
+    def __html__(self) -> str:
+        return self
 
 
-def _img(f: fg.SavedFigure) -> str:
-    data = base64.b64encode(f.png.read_bytes()).decode("ascii")
-    return (f'<figure data-figure="{_e(f.name)}"><img src="data:image/png;base64,{data}" alt="{_e(f.title)}">'
-            f"<figcaption>{_e(f.title)} (figures/{_e(f.name)}.png, .svg)</figcaption></figure>")
+def _finalize(value):
+    """Every `{{ value }}` of the templates: markup stays, anything else is escaped as `html.escape` does."""
+    return value if hasattr(value, "__html__") else _Html(html.escape(str(value), quote=True))
 
 
-def _table(header: list[str], rows: list[list[str]], left: int = 1, cls: str = "") -> str:
-    th = "".join(f'<th class="l">{_e(h)}</th>' if i < left else f"<th>{_e(h)}</th>" for i, h in enumerate(header))
-    body = "".join("<tr>" + "".join(f'<td class="l">{_e(c)}</td>' if i < left else f"<td>{_e(c)}</td>"
-                                    for i, c in enumerate(r)) + "</tr>" for r in rows)
-    return f'<table class="{cls}"><thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>'
+def _png64(f: fg.SavedFigure) -> str:
+    return base64.b64encode(f.png.read_bytes()).decode("ascii")
+
+
+@functools.cache
+def _environment() -> jinja2.Environment:
+    env = jinja2.Environment(loader=jinja2.PackageLoader("analysis", TEMPLATES),
+                             autoescape=jinja2.select_autoescape(default=True, default_for_string=True),
+                             finalize=_finalize, extensions=["jinja2.ext.i18n"], trim_blocks=True,
+                             lstrip_blocks=True, undefined=jinja2.StrictUndefined, keep_trailing_newline=False)
+    env.filters["png64"] = _png64
+    env.filters["text"] = _finalize  # a value for a {% trans %} block's variables, escaped as above
+    return env
+
+
+def _english(message: str) -> str:
+    return message
+
+
+def _english_plural(singular: str, plural: str, n: int) -> str:
+    return singular if n == 1 else plural
+
+
+@dataclass
+class Table:
+    """One table of the page: its header, its rows of cells (text), how many columns are left-aligned
+    and its class."""
+
+    header: list[str]
+    rows: list[list[str]]
+    left: int = 1
+    cls: str = ""
 
 
 def _count(n) -> str:
@@ -534,7 +563,7 @@ def _mse(m, se, unit: str = "") -> str:
     return f"{tx.num(m)} ± {tx.num(se)}{unit}" if tx.is_number(se) else f"{tx.num(m)}{unit} (no SE)"
 
 
-def _by_alpha_table(block: pd.DataFrame) -> str:
+def _by_alpha_table(block: pd.DataFrame) -> Table:
     header = ["α", "trials", "participants", "human reward", "robot reward",
               "human merge time [s] (trials/participants)", "robot merge time [s] (trials/participants)"]
     rows = []
@@ -546,10 +575,10 @@ def _by_alpha_table(block: pd.DataFrame) -> str:
                      *[f"{_mse(r[f'{a}_merge_time_mean_s'], r[f'{a}_merge_time_se_s'])} "
                        f"({_count(r[f'{a}_success_n'])}/{_count(r[f'{a}_merge_participants'])})"
                        for a in AGENTS]])
-    return _table(header, rows, cls="by-alpha")
+    return Table(header, rows, cls="by-alpha")
 
 
-def _failure_table(block: pd.DataFrame) -> str:
+def _failure_table(block: pd.DataFrame) -> Table:
     header = ["α", "trials", "participants", "human failed", "robot failed", "both failed", "collision",
               "caused by robot / human / both"]
     rows = []
@@ -560,10 +589,10 @@ def _failure_table(block: pd.DataFrame) -> str:
                  for k in ("human_failed", "robot_failed", "both_failed", "collision")]
         causes = " / ".join(_count(r.get(f"collision_{w}", 0)) for w in ("robot", "human", "both"))
         rows.append([a, _count(r["n_trials"]), _count(r["n_participants"]), *cells, causes])
-    return _table(header, rows, cls="failure-rate")
+    return Table(header, rows, cls="failure-rate")
 
 
-def _answers_table(block: pd.DataFrame, q: Question) -> str:
+def _answers_table(block: pd.DataFrame, q: Question) -> Table:
     header = ["α", "answered", "participants", *[o.label for o in q.options]]
     rows = []
     for r in block.itertuples(index=False):
@@ -572,7 +601,7 @@ def _answers_table(block: pd.DataFrame, q: Question) -> str:
         cells = [f"{_count(r[f'n_{o.value}'])} ({tx.pct(r[f'n_{o.value}'] / n)})" if n else tx.MISSING
                  for o in q.options]
         rows.append([condition_label(r["alpha"]), _count(n), _count(r["n_participants"]), *cells])
-    return _table(header, rows, cls="answers")
+    return Table(header, rows, cls="answers")
 
 
 def condition_notes(block: pd.DataFrame, road: str) -> list[str]:
@@ -664,60 +693,42 @@ def _adaptive_text(stats_block: dict, protocol: Protocol, content: ReportContent
     return paras
 
 
-def _exclusions_html(study: AnalysedStudy) -> str:
+def _exclusions(study: AnalysedStudy) -> dict:
     rows = [[s.description, s.rule, _count(s.trials), _count(s.participants)] for s in study.exclusions]
-    table = _table(["rule", "id", "trials excluded", "participants excluded entirely"], rows, left=2,
-                   cls="exclusions")
-    exported = tx.trials_text(study.n_trials_exported, study.n_participants_exported).replace(" from ", " of ")
-    analysed = tx.trials_text(study.n_trials, study.n_participants).replace(" from ", " of ")
-    verb = "is" if study.n_trials == 1 else "are"
-    text = (f"<p>The export holds {exported}. After the exclusions below, in this order (a trial counts under "
-            f"the first rule that removes it), <strong>{analysed}</strong> {verb} analysed.</p>")
-    notes = "".join(f'<p class="note">{_e(n)}</p>' for n in study.notes)
-    return text + table + notes
+    return {"table": Table(["rule", "id", "trials excluded", "participants excluded entirely"], rows, left=2,
+                           cls="exclusions"),
+            "exported": tx.trials_text(study.n_trials_exported,
+                                       study.n_participants_exported).replace(" from ", " of "),
+            "analysed": tx.trials_text(study.n_trials, study.n_participants).replace(" from ", " of "),
+            "verb": "is" if study.n_trials == 1 else "are", "notes": list(study.notes)}
 
 
-def _cross_check_html(cc: dict) -> str:
-    if cc["checked"] == 0:
-        return ('<p class="note">No tick records for the analysed trials, so success and merge time could not be '
-                "recomputed from the ticks.</p>")
-    s = (f"<p>Success and merge time recomputed from the tick records with <code>server.sim.measures</code> "
-         f"for {cc['checked']} analysed trials ({cc['without_ticks']} without ticks): ")
-    if not cc["mismatches"]:
-        return s + "they agree with trials.csv for every trial and both agents.</p>"
+def _cross_check(cc: dict) -> dict:
     rows = [[str(m["participant_id"]), str(m["trial_index"]), m["agent"], str(m["exported_success"]),
              str(m["ticks_success"]), tx.num(m["exported_merge_time_s"]), tx.num(m["ticks_merge_time_s"])]
             for m in cc["mismatches"][:20]]
-    return (s + f'<span class="warn">{len(cc["mismatches"])} disagree with trials.csv</span> '
-            "(the first 20 below); the analysis uses trials.csv.</p>"
-            + _table(["participant", "trial", "agent", "success (export)", "success (ticks)", "merge (export)",
-                      "merge (ticks)"], rows, left=3))
+    return {"cc": cc, "n_mismatches": len(cc["mismatches"]),
+            "table": Table(["participant", "trial", "agent", "success (export)", "success (ticks)",
+                            "merge (export)", "merge (ticks)"], rows, left=3)}
 
 
 _VIEW_TITLES = {"top-down": "Top-down view", "first-person": "First-person view"}
+
+
+def _view_title(view: str) -> str:
+    return _VIEW_TITLES.get(view, view)
 
 
 def _stat(x, digits: int = 2) -> str:
     return tx.num(x, digits) if tx.is_number(x) else tx.MISSING
 
 
-def _criticality_html(content: ReportContent, figs: list[fg.SavedFigure]) -> list[str]:
+def _criticality(content: ReportContent, figs: list[fg.SavedFigure]) -> dict:
     """Measured criticality per view and condition, and Q2 (perceived safety) against it."""
     dist, ps = content.criticality, content.perceived_safety
-    parts = ["<h2 id=\"criticality\">Criticality: measured and perceived safety</h2>",
-             '<p class="note">Surrogate safety measures of each trial, from its ticks (docs/task_model.md, '
-             "\"Criticality measures\"): minimum time to collision (TTC) and time headway while one car follows the "
-             "other in one lane band, post-encroachment time (PET) where their lane changes cross, minimum lateral "
-             "and longitudinal gaps, maximum deceleration rate to avoid a crash (DRAC). Median [quartiles] over the "
-             "trials in which the measure exists (n in brackets, of the trials with measures).</p>"]
-    if ps["n_without_measures"]:
-        parts.append(f'<p class="warn">{ps["n_without_measures"]} analysed trial(s) have no criticality measures '
-                     "(stored before them; `merge-study migrate` computes them from the stored ticks) and are left "
-                     "out of this section.</p>")
+    views = []
     for view in dict.fromkeys(dist["view"]):
         block = dist[dist["view"] == view]
-        if view != crit.ALL:
-            parts.append(f"<h3>{_e(_VIEW_TITLES.get(view, view))}</h3>")
         header = ["α", "trials (with measures)", *[f"{label} [{unit}]" for _, label, unit in crit.MEASURES],
                   f"TTC < {crit.TTC_CRITICAL_S:g} s"]
         rows = []
@@ -733,253 +744,144 @@ def _criticality_html(content: ReportContent, figs: list[fg.SavedFigure]) -> lis
             rows.append([ALL if level == crit.ALL else condition_label(level),
                          f"{_count(first['n_trials'])} ({_count(first['n_computed'])})", *cells,
                          f"{tx.pct(share)} ({_count(first['n_ttc_critical'])})" if tx.is_number(share) else tx.MISSING])
-        parts.append(_table(header, rows, cls="criticality"))
-    parts.append("<h3>Perceived safety against measured risk</h3>")
-    parts.append(f'<p class="note">Measured risk: the {_e(ps["risk"])}. Q2\'s option values run from “No” to '
-                 "“Yes”, so a positive Spearman ρ means the trials the participants called safer were the less "
-                 "critical ones. 95 % CI by Fisher's z (SE √(1.06 / (n − 3)), Fieller et al. 1957). "
-                 "tables/perceived_safety.csv and stats.json \"criticality\" hold every number.</p>")
+        views.append({"title": None if view == crit.ALL else _view_title(view),
+                      "table": Table(header, rows, cls="criticality")})
     rows = []
     for view, r in ps["by_view"].items():
-        rows.append([ALL if view == crit.ALL else _VIEW_TITLES.get(view, view), _count(r["n"]),
+        rows.append([ALL if view == crit.ALL else _view_title(view), _count(r["n"]),
                      _count(r["n_participants"]), _stat(r["rho"], 3),
                      f"[{_stat(r['ci_low'], 3)}, {_stat(r['ci_high'], 3)}]", _stat(r["p"], 4), _stat(r["q2_mean"]),
                      _stat(r["risk_ttc_median_s"]), r["reason"] or ""])
-    parts.append(_table(["view", "trials", "participants", "Spearman ρ", "95 % CI", "p", "mean Q2",
-                         "median time margin [s]", "note"], rows, cls="perceived-safety"))
-    rows = [[ALL if r["view"] == crit.ALL else _VIEW_TITLES.get(r["view"], r["view"]), condition_label(r["alpha"]),
+    by_view = Table(["view", "trials", "participants", "Spearman ρ", "95 % CI", "p", "mean Q2",
+                     "median time margin [s]", "note"], rows, cls="perceived-safety")
+    rows = [[ALL if r["view"] == crit.ALL else _view_title(r["view"]), condition_label(r["alpha"]),
              _count(r["n"]), _stat(r["rho"], 3), f"[{_stat(r['ci_low'], 3)}, {_stat(r['ci_high'], 3)}]",
              _stat(r["p"], 4), _stat(r["q2_mean"]), _stat(r["risk_ttc_median_s"])] for r in ps["by_condition"]]
-    parts.append(_table(["view", "α", "trials", "Spearman ρ", "95 % CI", "p", "mean Q2", "median time margin [s]"],
-                        rows, left=2, cls="perceived-safety-by-alpha"))
+    by_condition = Table(["view", "α", "trials", "Spearman ρ", "95 % CI", "p", "mean Q2", "median time margin [s]"],
+                         rows, left=2, cls="perceived-safety-by-alpha")
     m = ps["view_moderation"]
+    moderation = {"m": m}
     if m["status"] == "ok":
         ref, other = m["views"]
-        verdict = ("does" if m["p"] is not None and m["p"] < content.level else "does not detectably")
-        parts.append(f'<p id="view-moderation">Does the view change how well perceived safety tracks measured risk? '
-                     f"Linear mixed model {_e(m['model'])} (REML, {m['n_obs']} trials of {m['n_groups']} "
-                     "participants): "
-                     f"the slope of Q2 on the time margin is {_stat(m['slope_reference'], 3)} per s in the "
-                     f"{_e(ref)} view and {_stat(m['slope_other'], 3)} per s in the {_e(other)} view; the difference "
-                     f"(interaction) {_stat(m['interaction'], 3)} (SE {_stat(m['interaction_se'], 3)}, 95 % CI "
-                     f"[{_stat(m['ci_low'], 3)}, {_stat(m['ci_high'], 3)}]), z = {_stat(m['z'])}, p = "
-                     f"{_stat(m['p'], 4)}: the view {verdict} change it at the {content.level:g} level"
-                     f"{'' if m['converged'] else ' (the fit did not converge: read with care)'}.</p>")
-    else:
-        parts.append(f'<p class="note" id="view-moderation">The view\'s effect on how well perceived safety tracks '
-                     f"measured risk was not tested: {_e(m['reason'])}.</p>")
-    parts.append('<p class="note">The model treats Q2\'s values as an interval scale, linear in the time margin '
-                 "within each view, with a normal random intercept per participant and normal residuals; with the "
-                 "view within participants the two views' correlations are not independent, so Fisher's comparison "
-                 "of two correlations is not used.</p>")
-    parts.extend(_img(f) for f in figs)
-    return parts
+        moderation.update(
+            ref=ref, other=other,
+            verdict="does" if m["p"] is not None and m["p"] < content.level else "does not detectably",
+            slope_reference=_stat(m["slope_reference"], 3), slope_other=_stat(m["slope_other"], 3),
+            interaction=_stat(m["interaction"], 3), interaction_se=_stat(m["interaction_se"], 3),
+            ci_low=_stat(m["ci_low"], 3), ci_high=_stat(m["ci_high"], 3), z=_stat(m["z"]), p=_stat(m["p"], 4))
+    return {"ps": ps, "views": views, "by_view": by_view, "by_condition": by_condition, "moderation": moderation,
+            "figs": figs}
 
 
-def _reaction_html(content: ReportContent) -> list[str]:
+def _reaction_section(content: ReportContent) -> dict:
     info = content.stats.get("reaction_time") or {}
-    parts = ["<h2 id=\"reaction-time\">Reaction time to the robot's first move</h2>",
-             '<p class="note">From the tick at which the robot first moved sideways (the first frame that shows it '
-             "leaving its line) to the participant's first arrow key pressed or released after it, from the raw input "
-             "log (keyevents.csv: the page's own timestamp on the server's clock by the ping/pong clock offset); "
-             "analysis/reaction.py. Trials in which the robot never moved sideways have no reaction time.</p>"]
-    if not info.get("key_events"):
-        parts.append('<p class="note">No key events in the data (an export made before the input log, or nobody '
-                     "pressed a key).</p>")
-        return parts
-    rows = [[_e(r["condition"]), _count(r["trials_with_move"]), _count(r["responses"]), _stat(r["median_s"], 3),
-             _stat(r["mean_s"], 3), _stat(r["sd_s"], 3)] for r in info["by_condition"]]
-    parts.append(_table(["α level", "trials with a move", "responses", "median [s]", "mean [s]", "SD [s]"], rows,
-                        cls="reaction-time"))
-    return parts
+    rows = [[r["condition"], _count(r["trials_with_move"]), _count(r["responses"]), _stat(r["median_s"], 3),
+             _stat(r["mean_s"], 3), _stat(r["sd_s"], 3)] for r in info.get("by_condition", [])]
+    return {"key_events": bool(info.get("key_events")),
+            "table": Table(["α level", "trials with a move", "responses", "median [s]", "mean [s]", "SD [s]"], rows,
+                           cls="reaction-time")}
 
 
-def _by_view_html(protocol: Protocol, content: ReportContent) -> list[str]:
+def _by_view_blocks(protocol: Protocol, content: ReportContent) -> dict:
     """The split by view: each view's measures, failure rates and answers per alpha, and the paper's tests
     run on that view's trials alone."""
-    parts = ["<h2 id=\"by-view\">Split by view</h2>",
-             '<p class="note">The trials were driven in more than one view (the protocol\'s [view]); each block '
-             "below holds the tables and the paper's tests on one view's trials alone (tables/*_by_view.csv, "
-             "stats.json \"by_view\").</p>"]
-    parts.append(_table(["view", "trials", "participants"],
-                        [[_VIEW_TITLES.get(v, v), _count(b.n_trials), _count(b.n_participants)]
-                         for v, b in content.by_view.items()], cls="counts"))
-    for v, b in content.by_view.items():
-        parts.append(f'<h3 id="view-{_e(v)}">{_e(_VIEW_TITLES.get(v, v))}</h3>')
-        parts.append(_by_alpha_table(b.by_alpha[b.by_alpha["road_length_m"] == ALL]))
-        parts.append(_failure_table(b.failure_rate[b.failure_rate["road_length_m"] == ALL]))
-        for col, q in questions(protocol):
-            parts.append(f"<h4>{_e(col.upper())}: {_e(q.text)}</h4>")
-            parts.append(_answers_table(b.answers[(b.answers["road_length_m"] == ALL) & (b.answers["question"] == col)],
-                                        q))
-        parts.append(f"<h4>Tests on the {_e(_VIEW_TITLES.get(v, v).lower())}</h4>")
-        for p in _results_text(b.stats, protocol, content):
-            parts.append(f"<p>{_e(p)}</p>")
-    return parts
+    counts = Table(["view", "trials", "participants"],
+                   [[_view_title(v), _count(b.n_trials), _count(b.n_participants)] for v, b in content.by_view.items()],
+                   cls="counts")
+    blocks = [{"view": v, "title": _view_title(v),
+               "by_alpha": _by_alpha_table(b.by_alpha[b.by_alpha["road_length_m"] == ALL]),
+               "failure": _failure_table(b.failure_rate[b.failure_rate["road_length_m"] == ALL]),
+               "questions": [{"col": col, "q": q, "table": _answers_table(
+                   b.answers[(b.answers["road_length_m"] == ALL) & (b.answers["question"] == col)], q)}
+                   for col, q in questions(protocol)],
+               "tests": _results_text(b.stats, protocol, content)} for v, b in content.by_view.items()]
+    return {"counts": counts, "blocks": blocks}
 
 
-def _by_language_html(content: ReportContent) -> list[str]:
+def _by_language_blocks(content: ReportContent) -> dict:
     """The main table split by the participants' language (exploratory: no test is run on the split)."""
-    parts = ["<h2 id=\"by-language\">Split by language</h2>",
-             '<p class="note">The participants took the study in more than one language (the protocol\'s '
-             "[languages]; participants.language); the table per selfishness level on each language's participants' "
-             "trials alone, all road lengths (tables/by_alpha_by_language.csv, stats.json \"by_language\").</p>"]
-    parts.append(_table(["language", "trials", "participants"],
-                        [[_e(k), _count(n), _count(p)] for k, (n, p) in content.language_counts.items()], cls="counts"))
-    for k, b in content.by_language.items():
-        parts.append(f'<h3 id="language-{_e(k)}">Language: {_e(k)}</h3>')
-        parts.append(_by_alpha_table(b[b["road_length_m"] == ALL]))
-    return parts
+    return {"counts": Table(["language", "trials", "participants"],
+                            [[k, _count(n), _count(p)] for k, (n, p) in content.language_counts.items()], cls="counts"),
+            "blocks": [{"language": k, "by_alpha": _by_alpha_table(b[b["road_length_m"] == ALL])}
+                       for k, b in content.by_language.items()]}
 
 
-def _preregistration_html(protocol: Protocol, content: ReportContent) -> list[str]:
+def _preregistration(protocol: Protocol, content: ReportContent) -> dict | None:
     pre = protocol.preregistration
     if pre is None:
-        return ['<p class="note" id="preregistration">The protocol has no [preregistration]: no test is marked '
-                "planned or exploratory.</p>"]
+        return None
     info = content.stats["preregistration"]
-    parts = ["<h2 id=\"preregistration\">Preregistration: planned and exploratory tests</h2>",
-             f"<p>Hypotheses: {_e(pre.hypotheses)}</p>",
-             f'<p class="note">Preregistration SHA-256 {_e(info["sha256"])} (preregistration.md in the study '
-             "archive). The planned tests are the pooled tests it names; every other test in this report "
-             "(the per-road-length and per-view ones included) is exploratory.</p>"]
-    rows = [[_e(r["test"]), _e(r["analysis"]), _e(r["status"]), "" if r["p"] is None else f"{r['p']:.4g}"]
+    rows = [[r["test"], r["analysis"], r["status"], "" if r["p"] is None else f"{r['p']:.4g}"]
             for r in test_rows(content)]
-    parts.append(_table(["test (stats.json key)", "analysis", "status", "p"], rows, left=3, cls="tests"))
-    if info["not_computed"]:
-        parts.append(f'<p class="warn">Planned but not in this report: {_e(", ".join(info["not_computed"]))}.</p>')
-    return parts
+    return {"hypotheses": pre.hypotheses, "info": info,
+            "table": Table(["test (stats.json key)", "analysis", "status", "p"], rows, left=3, cls="tests")}
+
+
+def _by_road(protocol: Protocol, content: ReportContent, figs: dict[str, list[fg.SavedFigure]]) -> list[dict]:
+    out = []
+    for road, block_stats in content.stats["by_road_length"].items():
+        block = content.by_alpha[content.by_alpha["road_length_m"] == road]
+        sfx = _road_suffix(road)
+        qs = []
+        for col, q in questions(protocol):
+            ab = content.answers[(content.answers["road_length_m"] == road) & (content.answers["question"] == col)]
+            qs.append({"figs": [f for f in figs["answers"] if f.name == f"{col}_by_alpha{sfx}"],
+                       "table": _answers_table(ab, q), "notes": _answers_notes(ab, q, col, road)})
+        out.append({"title": _road_title(road),
+                    "figs": [f for f in figs["measures"] if f.name in (f"reward_by_alpha{sfx}",
+                                                                        f"merge_time_by_alpha{sfx}")],
+                    "by_alpha": _by_alpha_table(block), "notes": condition_notes(block, road),
+                    "failure": _failure_table(content.failure_rate[content.failure_rate["road_length_m"] == road]),
+                    "failure_figs": [f for f in figs["failure"] if f.name == f"failure_rate{sfx}"],
+                    "questions": qs, "tests": _results_text(block_stats, protocol, content)})
+    return out
 
 
 def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent,
-                figs: dict[str, list[fg.SavedFigure]]) -> str:
+                figs: dict[str, list[fg.SavedFigure]], *, gettext: Callable[[str], str] | None = None,
+                ngettext: Callable[[str, str, int], str] | None = None) -> str:
+    """report.html, from analysis/templates/report.html.j2. `gettext` / `ngettext` translate the
+    templates' text (default: English, the text itself)."""
     st = content.stats
     a, b = content.compare
-    parts = [f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{_e(protocol.study.name)}: "
-             f"report</title><style>{_CSS}</style></head><body>"]
-    parts.append(f"<h1>{_e(protocol.study.name)}: results</h1>")
-    parts.append(f'<p class="note">Data: {_e(study.source or "export")}. Protocol: '
-                 f'{_e(content.protocol_source or protocol.study.name)}. Generated {_e(st["meta"]["generated_at"])}. '
-                 f"Alphas: {_e(', '.join(f'{x:g}' for x in st['meta']['alphas']))}. Significance level "
-                 f"{content.level:g}. Safety layer over the robot's planner: "
-                 f"{_e(', '.join(_LAYER_WORDS.get(s, s) for s in st['meta']['safety']) or 'not recorded')} "
-                 "(docs/architecture.md).</p>")
-
-    if n_sim := simulated_only(study):
-        parts.append(f'<p class="warn" id="simulated-only">{_e(SIMULATED_ONLY.format(n=n_sim))}</p>')
-
-    parts.append("<h2 id=\"data\">Participants, trials and exclusions</h2>")
-    parts.append(_exclusions_html(study))
-    parts.append("<h3 id=\"flow\">Participant flow</h3>")
-    parts.extend(_img(f) for f in figs["flow"])
-    parts.append(_table(["stage", "part of", "participants", "trials", "from"],
-                        [[_e(r["stage"]), _e(r["part_of"] or ""), _count(r["participants"]),
-                          "" if pd.isna(r["trials"]) else _count(int(r["trials"])), _e(r["source"])]
-                         for r in content.flow.to_dict("records")], left=2, cls="flow"))
-    if not len(study.flow):
-        parts.append('<p class="note">The export has no flow.csv (made before it existed): the flow starts at '
-                     "the participants who drove.</p>")
-    parts.append('<p class="note">A stage\'s parts add up to it (tables/flow.csv; the database\'s stages from the '
-                 "export's flow.csv, the exclusions from analysis/exclusions.py).</p>")
-    parts.extend(_preregistration_html(protocol, content))
-    per_road = content.failure_rate[content.failure_rate["alpha"] == ALL]
-    parts.append(_table(["road", "trials", "participants"],
-                        [[_road_title(r.road_length_m), _count(r.n_trials), _count(r.n_participants)]
-                         for r in per_road.itertuples(index=False)], cls="counts"))
-    parts.append('<p class="note">Merge time is the time of an agent\'s last entry into its goal lane and exists '
-                 "only for trials in which the agent succeeded (it was in its goal lane when it reached the end of "
-                 "the road); both come from <code>server.sim.measures</code>. Reward is the agent's trial reward. "
-                 "Means are over trials, ± one standard error over trials; the tables give how many trials and "
-                 "participants each number rests on.</p>")
-
-    parts.append("<h2 id=\"results\">Results</h2>")
-    pa, pb = PAPER_COMPARISON
-    asked = "" if (a, b) == PAPER_COMPARISON else f" This report also compares α = {a:g} with α = {b:g}, as asked."
-    parts.append(f"<p class=\"note\">The paper compares the human's merge time at α = {pa:g} and α = {pb:g} with an "
-                 "unpaired t-test and the robot's merge time across the factors with a one-way ANOVA; the Welch "
-                 "variants, the reward ANOVAs, the mixed models (the study is within-subject) and the Kruskal-Wallis "
-                 f"tests go beyond it.{_e(asked)}</p>")
-    for p in _results_text(st, protocol, content):
-        parts.append(f"<p>{_e(p)}</p>")
-    for w in content.warnings:
-        parts.append(f'<p class="warn">{_e(w)}</p>')
-
-    parts.append("<h2 id=\"measures\">Reward and merge time per selfishness factor</h2>")
     pooled = content.by_alpha[content.by_alpha["road_length_m"] == ALL]
-    parts.append('<div class="figs">' + "".join(_img(f) for f in figs["measures"][:2]) + "</div>")
-    parts.append(_by_alpha_table(pooled))
-    parts.append(f'<p class="note">Mean ± SE over trials; “{tx.MISSING}” where a number does not exist; merge '
-                 "times rest on the successful trials (and participants) in brackets.</p>")
-    for n in condition_notes(pooled, ALL):
-        parts.append(f'<p class="note">{_e(n)}</p>')
-
-    if content.by_level is not None:
-        parts.append(_levels_html(content))
-        parts.append('<div class="figs">' + "".join(_img(f) for f in figs["estimate"]) + "</div>")
-
-    parts.append("<h2 id=\"failure\">Failure rate</h2>")
-    parts.append(_failure_table(content.failure_rate[content.failure_rate["road_length_m"] == ALL]))
-    parts.append('<p class="note">Share of analysed trials in which the agent did not reach the end of the road in '
-                 "its goal lane (count in brackets). A collision ends the trial and counts as a failure of both "
-                 "agents; a collided trial has no merge time, so it leaves the merge-time tests. Who caused a "
-                 "collision is the car whose own move closed the last gap the other could not have escaped "
-                 "(docs/task_model.md).</p>")
-    parts.append(_img(figs["failure"][0]))
-
-    parts.extend(_criticality_html(content, figs["criticality"]))
-
-    parts.extend(_reaction_html(content))
-
-    parts.append("<h2 id=\"answers\">Questionnaire</h2>")
     answers_pooled = content.answers[content.answers["road_length_m"] == ALL]
-    for col, q in questions(protocol):
-        parts.append(f"<h3>{_e(col.upper())}: {_e(q.text)}</h3>")
-        fq = [f for f in figs["answers"] if f.name == f"{col}_by_alpha"]
-        parts.extend(_img(f) for f in fq)
-        parts.append(_answers_table(answers_pooled[answers_pooled["question"] == col], q))
-        for n in _answers_notes(answers_pooled[answers_pooled["question"] == col], q, col, ALL):
-            parts.append(f'<p class="note">{_e(n)}</p>')
-
-    parts.append("<h2 id=\"by-road\">Split by road length</h2>")
-    for road, block_stats in st["by_road_length"].items():
-        parts.append(f"<h3>{_e(_road_title(road))}</h3>")
-        block = content.by_alpha[content.by_alpha["road_length_m"] == road]
-        sfx = _road_suffix(road)
-        parts.append('<div class="figs">' + "".join(
-            _img(f) for f in figs["measures"] if f.name in (f"reward_by_alpha{sfx}", f"merge_time_by_alpha{sfx}"))
-            + "</div>")
-        parts.append(_by_alpha_table(block))
-        for n in condition_notes(block, road):
-            parts.append(f'<p class="note">{_e(n)}</p>')
-        parts.append(_failure_table(content.failure_rate[content.failure_rate["road_length_m"] == road]))
-        parts.extend(_img(f) for f in figs["failure"] if f.name == f"failure_rate{sfx}")
-        for col, q in questions(protocol):
-            ab = content.answers[(content.answers["road_length_m"] == road) & (content.answers["question"] == col)]
-            parts.extend(_img(f) for f in figs["answers"] if f.name == f"{col}_by_alpha{sfx}")
-            parts.append(_answers_table(ab, q))
-            for n in _answers_notes(ab, q, col, road):
-                parts.append(f'<p class="note">{_e(n)}</p>')
-        parts.append(f"<h4>Tests on the {_e(_road_title(road))}</h4>")
-        for p in _results_text(block_stats, protocol, content):
-            parts.append(f"<p>{_e(p)}</p>")
-
-    if content.by_view:
-        parts.extend(_by_view_html(protocol, content))
-    if content.by_language:
-        parts.extend(_by_language_html(content))
-
-    parts.append("<h2 id=\"trajectories\">Trajectories</h2>")
-    if figs["trajectories"]:
-        parts.append('<p class="note">Lateral position (lane boundary dashed) and speed over time; dotted vertical '
-                     "lines mark each successful agent's merge time.</p>")
-        parts.extend(_img(f) for f in figs["trajectories"])
-    else:
-        parts.append('<p class="note">No trajectories: no tick records for the chosen trials.</p>')
-
-    parts.append("<h2 id=\"cross-check\">Cross-check against the tick records</h2>")
-    parts.append(_cross_check_html(content.cross_check))
-    parts.append(f'<p class="note">Every statistic with its degrees of freedom and p value is in stats.json; the '
-                 f"tables are in tables/ (by_alpha.csv, failure_rate.csv, answers.csv, exclusions.csv). "
-                 f"Stats keys use α spelled as in {_e(alpha_key(a))}.</p>")
-    parts.append("</body></html>")
-    return "\n".join(parts)
+    per_road = content.failure_rate[content.failure_rate["alpha"] == ALL]
+    context = {
+        "name": protocol.study.name, "source": study.source or "export",
+        "protocol_source": content.protocol_source or protocol.study.name,
+        "generated_at": st["meta"]["generated_at"], "alphas": ", ".join(f"{x:g}" for x in st["meta"]["alphas"]),
+        "level": f"{content.level:g}",
+        "safety": ", ".join(_LAYER_WORDS.get(s, s) for s in st["meta"]["safety"]) or "not recorded",
+        "simulated_only": SIMULATED_ONLY.format(n=n_sim) if (n_sim := simulated_only(study)) else None,
+        "exclusions": _exclusions(study), "figs": figs,
+        "flow": Table(["stage", "part of", "participants", "trials", "from"],
+                      [[r["stage"], r["part_of"] or "", _count(r["participants"]),
+                        "" if pd.isna(r["trials"]) else _count(int(r["trials"])), r["source"]]
+                       for r in content.flow.to_dict("records")], left=2, cls="flow"),
+        "has_flow_csv": bool(len(study.flow)),
+        "preregistration": _preregistration(protocol, content),
+        "per_road": Table(["road", "trials", "participants"],
+                          [[_road_title(r.road_length_m), _count(r.n_trials), _count(r.n_participants)]
+                           for r in per_road.itertuples(index=False)], cls="counts"),
+        "paper": [f"{x:g}" for x in PAPER_COMPARISON],
+        "asked": "" if (a, b) == PAPER_COMPARISON else
+                 f" This report also compares α = {a:g} with α = {b:g}, as asked.",
+        "results": _results_text(st, protocol, content), "warnings": content.warnings,
+        "by_alpha": _by_alpha_table(pooled), "missing": tx.MISSING, "condition_notes": condition_notes(pooled, ALL),
+        "levels": _levels(content) if content.by_level is not None else None,
+        "failure": _failure_table(content.failure_rate[content.failure_rate["road_length_m"] == ALL]),
+        "criticality": _criticality(content, figs["criticality"]), "reaction": _reaction_section(content),
+        "questions": [{"col": col, "q": q, "figs": [f for f in figs["answers"] if f.name == f"{col}_by_alpha"],
+                       "table": _answers_table(answers_pooled[answers_pooled["question"] == col], q),
+                       "notes": _answers_notes(answers_pooled[answers_pooled["question"] == col], q, col, ALL)}
+                      for col, q in questions(protocol)],
+        "by_road": _by_road(protocol, content, figs),
+        "by_view": _by_view_blocks(protocol, content) if content.by_view else None,
+        "by_language": _by_language_blocks(content) if content.by_language else None,
+        "cross_check": _cross_check(content.cross_check), "alpha_key": alpha_key(a),
+    }
+    env = _environment()
+    template = env.get_template("report.html.j2")
+    translations = {"gettext": gettext or _english, "ngettext": ngettext or _english_plural}
+    return template.render(context, **translations)

@@ -66,8 +66,8 @@ def main() -> None:
             for i in range(drives):
                 cond = Condition(road_length_m=200.0, alpha=alphas[i % len(alphas)])
                 spec = draw_trial(protocol, rng, i, False, cond)
-                human = make_driver("collaborative", protocol, selfishness=truth, reflex=reflex)
-                robot = make_robot(protocol, spec.alpha)
+                human = make_driver("collaborative", protocol, task_model=model, selfishness=truth, reflex=reflex)
+                robot = make_robot(protocol, spec.alpha, model=model)
                 _, ticks = play_trial(protocol, model, spec, KinematicWorld(model), human, robot)
                 for k in ticks:
                     info = k.planner

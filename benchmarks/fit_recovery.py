@@ -47,8 +47,8 @@ def one(k: int) -> dict:
     tracks = []
     with make_world("kinematic", model, protocol) as world:
         for spec in schedule_for(protocol, 31, f"recovery-{k}"):
-            human = make_driver("collaborative", protocol, reflex=True, **params)
-            _, ticks = play_trial(protocol, model, spec, world, human, make_robot(protocol, spec.alpha))
+            human = make_driver("collaborative", protocol, task_model=model, reflex=True, **params)
+            _, ticks = play_trial(protocol, model, spec, world, human, make_robot(protocol, spec.alpha, model=model))
             tracks.append(track_of_ticks(ticks, spec.road_length_m, spec.human_goal, spec.robot_goal))
     start = time.process_time()
     fit = fit_participant(protocol, tracks, participant=str(k))

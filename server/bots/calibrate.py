@@ -333,8 +333,8 @@ def simulate_participant(population: Population, seed: int, number: int) -> list
     for spec in schedule_for(protocol, seed, participant_key(seed, number)):
         if spec.practice:
             continue
-        robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive)
-        result, ticks = play_trial(protocol, model, spec, world, human.make(protocol), robot)
+        robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive, model=model)
+        result, ticks = play_trial(protocol, model, spec, world, human.make(protocol, model), robot)
         rows.append({"seed": seed, "participant": number, "model": name, "alpha": spec.alpha,
                      "road": spec.road_length_m, "adaptive": spec.condition.adaptive is not None,
                      "collision": bool(result.collision), "human_success": bool(result.human.success),
@@ -445,11 +445,12 @@ def grid_points(frees: list[Free], points: int) -> list[list[float]]:
 
 
 def search(objective: Callable[[list[float]], float], frees: list[Free], start: list[float], *,
-           method: str = "cma", budget: int = 40, points: int = 5, seed: int = 0,
+           method: str = "cma", budget: int = 40, points: int = 5, seed: int = 0, step: float = 0.3,
            on_eval: Callable[[list[float], float], None] | None = None) -> tuple[list[float], float, int]:
     """Minimise `objective` over the free parameters' box; (best values, best objective, evaluations).
-    The start is evaluated first. `cma`: CMA-ES on the box scaled to [0, 1] until `budget` evaluations;
-    `grid`: every point of the grid (`budget` does not apply)."""
+    The start is evaluated first. `cma`: CMA-ES on the box scaled to [0, 1] until `budget` evaluations,
+    its first step `step` (a share of each free range: 0.3 explores the box, 0.05-0.1 refines around a
+    start that is already fitted); `grid`: every point of the grid (`budget` and `step` do not apply)."""
     seen: dict[tuple, float] = {}
 
     def f(values: list[float]) -> float:
@@ -471,13 +472,15 @@ def search(objective: Callable[[list[float]], float], frees: list[Free], start: 
         raise CalibrationError(f"unknown method {method!r}; expected cma or grid")
     if budget < 2:
         raise CalibrationError("--budget must be at least 2 evaluations")
+    if not 0.0 < step <= 1.0:
+        raise CalibrationError(f"--step {step} must be in (0, 1]: a share of each free parameter's range")
     from cmaes import CMA
 
     lo = np.array([fr.low for fr in frees])
     span = np.array([fr.high - fr.low for fr in frees])
     unit = np.clip((np.array(start) - lo) / span, 0.0, 1.0)
     dims = len(frees)
-    optimizer = CMA(mean=unit, sigma=0.3, bounds=np.tile([0.0, 1.0], (dims, 1)), seed=int(seed),
+    optimizer = CMA(mean=unit, sigma=float(step), bounds=np.tile([0.0, 1.0], (dims, 1)), seed=int(seed),
                     population_size=max(4, 4 + int(3 * math.log(dims))) if dims > 1 else 4)
     evaluations = 1
     while evaluations < budget:
@@ -511,7 +514,7 @@ class Calibration:
 
 def calibrate(protocol: Protocol, template: Population, frees: list[Free], targets: TargetSet, *,
               participants: int = 21, seeds: list[int] = (1, 2), world: str = "kinematic", method: str = "cma",
-              budget: int = 40, points: int = 5, seed: int = 0, jobs: int = 1,
+              budget: int = 40, points: int = 5, seed: int = 0, step: float = 0.3, jobs: int = 1,
               progress: Callable[[int, list[float], float], None] | None = None) -> Calibration:
     """Fit the free parameters of `template` to `targets` (see the module docstring)."""
     check_frees(template, frees)
@@ -540,7 +543,7 @@ def calibrate(protocol: Protocol, template: Population, frees: list[Free], targe
 
         start = start_values(template, frees)
         best, best_d, n = search(lambda v: evaluate(v).distance, frees, start, method=method, budget=budget,
-                                 points=points, seed=seed, on_eval=on_eval)
+                                 points=points, seed=seed, step=step, on_eval=on_eval)
     fitted = candidate(template, frees, best)
     return Calibration(population=fitted, values=dict(zip((f.path for f in frees), best, strict=True)),
                        distance=best_d, start_distance=history[0]["distance"], evaluations=n,

@@ -299,7 +299,10 @@ class CollaborativeDriver(HumanDriver):
 
     name = "collaborative"
 
-    def __init__(self, protocol: Protocol, *, selfishness: float = 0.5, min_speed_mps: float = 0.0, **common):
+    def __init__(self, protocol: Protocol, task_model: TaskModel | None = None, *, selfishness: float = 0.5,
+                 min_speed_mps: float = 0.0, **common):
+        """`task_model`: the protocol's task model when the caller has built it (one per trial); default:
+        built here from the protocol."""
         from server.planning import PlannerParams
 
         if not 0.0 <= selfishness <= 1.0:
@@ -308,7 +311,7 @@ class CollaborativeDriver(HumanDriver):
             raise ValueError(f"min_speed_mps {min_speed_mps!r} must be a non-negative number")
         self.selfishness = float(selfishness)
         self.min_speed_mps = float(min_speed_mps)
-        self.planner = PlannerParams.from_protocol(protocol)
+        self.planner = PlannerParams.from_protocol(protocol, model=task_model)
         super().__init__(self.planner.model, **common)
 
     def decide(self, obs: Observation) -> tuple[Action, dict | None]:
@@ -368,12 +371,14 @@ class SelfishDriver(HumanDriver):
 
     name = "selfish"
 
-    def __init__(self, protocol: Protocol, *, horizon: int | None = None, **common):
+    def __init__(self, protocol: Protocol, task_model: TaskModel | None = None, *, horizon: int | None = None,
+                 **common):
+        """`task_model`: the protocol's task model when the caller has built it (one per trial)."""
         self.horizon = int(protocol.planner.horizon_steps if horizon is None else horizon)
         if self.horizon < 1:
             raise ValueError(f"horizon {horizon!r} must be at least 1 planner step")
         self.tie_tolerance = protocol.planner.tie_tolerance
-        super().__init__(TaskModel.from_protocol(protocol), **common)
+        super().__init__(task_model or TaskModel.from_protocol(protocol), **common)
 
     def decide(self, obs: Observation) -> tuple[Action, dict | None]:
         m = self.model
@@ -467,11 +472,14 @@ def parameters_of(name: str) -> tuple[str, ...]:
     return parameter_names(_CLASSES[name])
 
 
-def make_driver(name: str, model_or_protocol: TaskModel | Protocol, **params) -> HumanDriver:
+def make_driver(name: str, model_or_protocol: TaskModel | Protocol, *, task_model: TaskModel | None = None,
+                **params) -> HumanDriver:
     """The driver model `name` with these parameters (unknown parameters are refused).
 
     The planning models need the protocol (planner settings); given only a task model they use the
-    paper protocol's planner settings with that task model's dynamics.
+    paper protocol's planner settings with that task model's dynamics. `task_model`, with a protocol:
+    its task model (`TaskModel.from_protocol`) when the caller has built it, as a trial does once for
+    its world, its robot and its driver; default: built here.
     """
     cls = _CLASSES.get(name)
     if cls is None:
@@ -483,13 +491,15 @@ def make_driver(name: str, model_or_protocol: TaskModel | Protocol, **params) ->
                          f"its parameters: {', '.join(allowed)}")
     params = {k: v for k, v in params.items() if v is not None}
     if isinstance(model_or_protocol, Protocol):
-        protocol, model = model_or_protocol, TaskModel.from_protocol(model_or_protocol)
+        protocol, model = model_or_protocol, task_model or TaskModel.from_protocol(model_or_protocol)
+    elif task_model is not None:
+        raise ValueError("task_model goes with a protocol: given a task model, pass it alone")
     else:
         protocol, model = None, model_or_protocol
     if cls in _NEEDS_PROTOCOL:
         if protocol is None:
-            protocol = _with_model(_paper_protocol(), model)
-        return cls(protocol, **params)
+            return cls(_with_model(_paper_protocol(), model), **params)
+        return cls(protocol, model, **params)
     return cls(model, **params)
 
 

@@ -50,8 +50,9 @@ class HumanSpec:
         if self.params.get("reflex") is None:
             object.__setattr__(self, "params", {**self.params, "reflex": True})
 
-    def make(self, protocol: Protocol) -> HumanDriver:
-        return make_driver(self.model, protocol, **self.params)
+    def make(self, protocol: Protocol, task_model: TaskModel | None = None) -> HumanDriver:
+        """The driver, on the protocol's task model `task_model` when the caller has built it."""
+        return make_driver(self.model, protocol, task_model=task_model, **self.params)
 
     @property
     def alpha(self) -> float | None:
@@ -144,7 +145,7 @@ def simulate_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world:
     """Drive one trial and answer its questions; touches no database."""
     from server.planning import make_robot
 
-    robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive)
+    robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive, model=model)
     result, ticks = play_trial(protocol, model, spec, world, driver, robot)
     answers = response.answer(model, protocol.questionnaire, track_of(ticks), spec.human_goal, spec.robot_goal,
                               result.collision, np.random.default_rng(sub_seed(spec.seed, RESPONSE_STREAM)))
@@ -238,13 +239,13 @@ def simulate_participant(protocol: Protocol, participant_id: int, public_id: str
     The same parts as a local worker's, in the same order, so the stored rows are the same. A
     participant the protocol's eligibility screens out (as `flow.demographics` will) drives nothing."""
     cpu_start = time.process_time()
-    model = TaskModel.from_protocol(protocol)
+    model = TaskModel.from_protocol(protocol)  # the participant's one task model: world, driver, robots, trials
     person = person_of(public_id)
     records: list[TrialRecord] = []
     if protocol.eligibility.unmet(age=person["age"], driving_licence=person["driving_licence"]) is None:
         world = make_world(world_kind, model, protocol)
         try:
-            driver = human.make(protocol)
+            driver = human.make(protocol, model)
             for spec in specs:
                 records.append(simulate_trial(protocol, model, spec, world, driver, response))
                 if report is not None:

@@ -175,12 +175,13 @@ class _Worker:
         self._world: World | None = None
         self._world_key: str | None = None
 
-    def world_for(self, protocol: Protocol) -> World:
+    def world_for(self, protocol: Protocol, model: TaskModel) -> World:
+        """The worker's world for this protocol (`model`: its task model), kept while the protocol is."""
         key = protocol_hash(protocol)
         if self._world is None or self._world_key != key:
             if self._world is not None:
                 self._world.close()
-            self._world = make_world(self.world_kind, TaskModel.from_protocol(protocol), protocol)
+            self._world = make_world(self.world_kind, model, protocol)
             self._world_key = key
         return self._world
 
@@ -195,9 +196,9 @@ class _Worker:
             p = s.get(Participant, participant_id)
             protocol = flow.protocol_of(p)
             public_id = p.public_id
-        model = TaskModel.from_protocol(protocol)
-        world = self.world_for(protocol)
-        driver = human.make(protocol)
+        model = TaskModel.from_protocol(protocol)  # the participant's one task model
+        world = self.world_for(protocol, model)
+        driver = human.make(protocol, model)
         store_start(self.db, participant_id, person_of(public_id))
         outcomes: Counter = Counter()
         while (begun := begin_next(self.db, participant_id, protocol, self.world_kind)) is not None:

@@ -139,6 +139,9 @@ def calibrate(
     method: Annotated[str, typer.Option(help="cma (CMA-ES) or grid")] = "cma",
     budget: Annotated[int, typer.Option(min=2, help="cma: evaluations of candidate populations")] = 40,
     points: Annotated[int, typer.Option(min=2, help="grid: values per free parameter")] = 5,
+    step: Annotated[float, typer.Option(
+        help="cma: the first step, a share of each free range (0.3 explores; 0.05-0.1 refines a fitted start)")
+    ] = 0.3,
     participants: Annotated[int, typer.Option(min=1, help="simulated participants per seed and candidate")] = 21,
     seeds: Annotated[str, typer.Option(help="study seeds the fit simulates (comma-separated)")] = "1,2",
     check_seeds: Annotated[str | None, typer.Option(
@@ -210,8 +213,8 @@ def calibrate(
                f"{world} world) ...", err=True)
     try:
         fit = run_calibration(proto, template, frees, target_set, participants=participants, seeds=fit_seeds,
-                              world=world, method=method, budget=budget, points=points, seed=seed, jobs=jobs,
-                              progress=progress)
+                              world=world, method=method, budget=budget, points=points, seed=seed, step=step,
+                              jobs=jobs, progress=progress)
     except CalibrationError as exc:
         raise _fail(str(exc)) from None
     if not math.isfinite(fit.distance):
@@ -243,6 +246,7 @@ def calibrate(
     if out is not None:
         record = {
             "method": method, "budget": budget if method == "cma" else None,
+            **({"step": step} if method == "cma" and step != 0.3 else {}),
             "points": points if method == "grid" else None,
             "search_seed": seed, "free": {f.path: [f.low, f.high] for f in frees}, "fitted": fit.values,
             "template": {"name": template.name, "file": str(population), "hash": template.hash},

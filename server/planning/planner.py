@@ -37,9 +37,11 @@ class PlannerParams:
     mode: str  # "exact" or "paper"
 
     @classmethod
-    def from_protocol(cls, protocol: Protocol) -> PlannerParams:
+    def from_protocol(cls, protocol: Protocol, *, model: TaskModel | None = None) -> PlannerParams:
+        """The protocol's planner settings; `model`: the protocol's task model when the caller has built
+        it (`TaskModel.from_protocol(protocol)`, once per trial), else built here."""
         p = protocol.planner
-        return cls(model=TaskModel.from_protocol(protocol), horizon=p.horizon_steps, budget_s=p.budget_s,
+        return cls(model=model or TaskModel.from_protocol(protocol), horizon=p.horizon_steps, budget_s=p.budget_s,
                    tie_tolerance=p.tie_tolerance, tie_breaking=p.tie_breaking, mode=p.mode)
 
 

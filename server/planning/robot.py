@@ -14,7 +14,7 @@ from server.planning import safety
 from server.planning.estimator import SelfishnessEstimator
 from server.planning.planner import MODES, PlannerParams, PlanResult, _choose, _on_road, plan
 from server.sim.control import Controller, Decision
-from server.sim.model import Action
+from server.sim.model import Action, TaskModel
 from server.sim.trial import Observation
 from study_protocol.schema import Adaptive, Protocol
 
@@ -35,8 +35,11 @@ class PlannerRobot(Controller):
     name = "planner"
 
     def __init__(self, protocol: Protocol, alpha: float, mode: str | None = None, seed: int = 0,
-                 budget_s: float | None = None, safety_mode: str | None = None, adaptive: Adaptive | None = None):
-        self.params = PlannerParams.from_protocol(protocol)
+                 budget_s: float | None = None, safety_mode: str | None = None, adaptive: Adaptive | None = None,
+                 model: TaskModel | None = None):
+        # `model`: the protocol's task model, built once where the trial starts; the planner and the
+        # estimator share it (and with it the motion graphs of server/planning/tree.py)
+        self.params = PlannerParams.from_protocol(protocol, model=model)
         self.estimator = SelfishnessEstimator(protocol, self.params.model)
         self.adaptive = adaptive  # None: the robot keeps `alpha`; else the rule sets it from the estimate
         self.safety = safety_mode or protocol.planner.safety

@@ -17,16 +17,20 @@ own trees. Two observations keep the trees cheap:
 Positions are computed with the same floating-point operations as `TaskModel.step_arrays`, so a
 tree node's state equals the model's state after the same actions exactly.
 
-Motion graphs are kept, per process, in a small cache by (model, car's root, horizon)
+Motion graphs are kept, per process, in a small cache by (task model, car's root, horizon)
 (`GraphCache`): a car that holds its speed in its lane, or a plan and the estimate made from the same
-state, asks for the same graph again. A graph is read-only once built, and a state's values depend
-only on the state, so a tree over a cached graph built with other roots is the same tree.
+state, asks for the same graph again. The model is the trial's one `TaskModel` object (built once
+where the trial starts and passed to its robot, estimator and driver), so the cache tells models
+apart by identity, not by hashing their eleven fields at every lookup. A graph is read-only once
+built, and a state's values depend only on the state, so a tree over a cached graph built with other
+roots is the same tree.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import weakref
 from collections import OrderedDict
 
 import numpy as np
@@ -170,6 +174,10 @@ Root = tuple[float, float, int]  # a car's (x, v, goal lane) at the start of a p
 class GraphCache:
     """The motion graphs built last, by (model, root, horizon): an LRU of at most `size` roots.
 
+    The model is keyed by identity (the trial's one object; a weak reference beside each entry makes
+    sure the id is still that model's): an equal model built elsewhere has graphs of its own, equal
+    ones, so a cached graph is never another model's.
+
     `graphs` returns a (graph, root index) per root asked for; the roots not in the cache are built
     together as one graph (half the array operations of two), which is then kept under each of them.
     About 150-350 kB per graph; the default of 16 roots keeps at most a few MB per process
@@ -179,20 +187,21 @@ class GraphCache:
 
     def __init__(self, size: int):
         self.size = max(int(size), 0)
-        self._table: OrderedDict[tuple, tuple[MotionGraph, int]] = OrderedDict()
+        self._table: OrderedDict[tuple, tuple[MotionGraph, int, weakref.ref]] = OrderedDict()
         self._lock = threading.Lock()
         self.hits = self.misses = 0
 
     def graphs(self, model: TaskModel, roots: list[Root], horizon: int) -> list[tuple[MotionGraph, int]]:
         roots = [(float(x), float(v), int(g)) for x, v, g in roots]
-        keys = [(model, r, horizon) for r in roots]
+        mid = id(model)
+        keys = [(mid, r, horizon) for r in roots]
         found: list[tuple[MotionGraph, int] | None] = [None] * len(roots)
         with self._lock:
             for i, key in enumerate(keys):
                 got = self._table.get(key)
-                if got is not None:
+                if got is not None and got[2]() is model:  # not a dead model's whose id was reused
                     self._table.move_to_end(key)
-                    found[i] = got
+                    found[i] = got[:2]
         missing = [i for i, got in enumerate(found) if got is None]
         if missing:
             graph = MotionGraph(model, [roots[i] for i in missing], horizon)
@@ -202,8 +211,9 @@ class GraphCache:
             self.hits += len(roots) - len(missing)
             self.misses += len(missing)
             if self.size:
+                ref = weakref.ref(model)
                 for i in missing:
-                    self._table[keys[i]] = found[i]
+                    self._table[keys[i]] = (*found[i], ref)
                     self._table.move_to_end(keys[i])
                 while len(self._table) > self.size:
                     self._table.popitem(last=False)

@@ -18,9 +18,10 @@ ROBOT_SEED_OFFSET = 1
 
 
 def run_trial(protocol: Protocol, spec: TrialSpec, world: World, human: Controller,
-              robot: Controller) -> tuple[TrialResult, list[Tick]]:
-    """Run one trial to its end and return its result and every tick."""
-    trial = Trial(protocol, spec, world)
+              robot: Controller, *, model: TaskModel | None = None) -> tuple[TrialResult, list[Tick]]:
+    """Run one trial to its end and return its result and every tick. `model`: the protocol's task model
+    when the caller has built it (the one its world, robot and driver were made with)."""
+    trial = Trial(protocol, spec, world, model)
     human.reset(spec.seed)
     robot.reset(spec.seed + ROBOT_SEED_OFFSET)
     trial.start()
@@ -36,10 +37,11 @@ def run_trial(protocol: Protocol, spec: TrialSpec, world: World, human: Controll
 
 
 def run_trial_with_snapshots(protocol: Protocol, spec: TrialSpec, world: World, human: Controller,
-                             robot: Controller) -> tuple[TrialResult, list[Tick], dict[int, Controller]]:
+                             robot: Controller, *, model: TaskModel | None = None
+                             ) -> tuple[TrialResult, list[Tick], dict[int, Controller]]:
     """`run_trial`, keeping a copy of the human controller as it was before it acted at every tick (for
     `robot_could_avoid`, which replays the human's reactions to another robot action)."""
-    trial = Trial(protocol, spec, world)
+    trial = Trial(protocol, spec, world, model)
     human.reset(spec.seed)
     robot.reset(spec.seed + ROBOT_SEED_OFFSET)
     trial.start()
@@ -137,7 +139,6 @@ def simulate_one(protocol: Protocol, *, world: str, road: float, alpha: float, s
 
     from server.bots.drivers import make_driver
     from server.planning import make_robot
-    from server.sim.model import TaskModel
     from server.sim.worlds import make_world
     from study_protocol.schedule import draw_trial
     from study_protocol.schema import Condition
@@ -150,10 +151,10 @@ def simulate_one(protocol: Protocol, *, world: str, road: float, alpha: float, s
     spec = draw_trial(protocol, np.random.default_rng(seed), 0, False,
                       Condition(road_length_m=road, alpha=alpha))
     spec = dataclasses.replace(spec, seed=seed)  # the command's seed also seeds tie-breaking
-    model = TaskModel.from_protocol(protocol)
-    driver = make_driver(human, protocol, **(human_params or {}))
+    model = TaskModel.from_protocol(protocol)  # the trial's one task model: its world, driver, robot, record
+    driver = make_driver(human, protocol, task_model=model, **(human_params or {}))
     with make_world(world, model, protocol) as w:
-        result, ticks = run_trial(protocol, spec, w, driver, make_robot(protocol, alpha))
+        result, ticks = run_trial(protocol, spec, w, driver, make_robot(protocol, alpha, model=model), model=model)
     out = {
         "world": world, "human_model": human, "human_params": driver.params(),
         "safety": protocol.planner.safety,

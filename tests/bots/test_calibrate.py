@@ -157,6 +157,21 @@ def test_cma_search_finds_the_minimum_of_a_known_function_and_starts_where_told(
     assert again[0] == best  # seeded: the same search twice
 
 
+def test_a_small_first_step_refines_around_the_start_and_a_step_outside_the_unit_range_is_refused():
+    frees = [Free("a", 0.0, 1.0), Free("b", 0.0, 10.0)]
+
+    def spread(step):
+        calls = []
+        search(lambda x: calls.append(x) or sum(x), frees, [0.5, 5.0], method="cma", budget=9, seed=3, step=step)
+        # the first generation's farthest point from the start, as a share of each range
+        return max(max(abs(x[0] - 0.5), abs(x[1] - 5.0) / 10) for x in calls[1:9])
+
+    near, wide = spread(0.02), spread(0.3)
+    assert near < 0.1 < wide
+    with pytest.raises(CalibrationError, match="--step"):
+        search(lambda x: 0.0, frees, [0.5, 5.0], method="cma", budget=4, step=0.0)
+
+
 def test_grid_search_takes_every_point_and_never_ends_worse_than_its_start():
     frees = [Free("a", 0.0, 1.0)]
     seen = []
