@@ -98,9 +98,11 @@ def test_a_withdrawn_participant_ends_its_bot_cleanly_and_the_other_bots_go_on(t
 
     from server.db.models import Participant, Trial
 
-    # The withdrawal must reach the server while the drive it found is still open: the drive's time cap is
-    # that window. 8 s was too short on a busy CI machine (the POST landed after the drive had timed out).
-    protocol = quick_protocol(trials=2, time_cap_s=25.0)
+    # The withdrawal must reach the server while the drive it found is still open. A gap bot merges within
+    # seconds, and on a busy machine the POST has landed after the drive ended (completed, twice in CI-like
+    # runs), so the drive is found in a 10 s countdown (the most a protocol allows): the window is the countdown
+    # plus the drive.
+    protocol = quick_protocol(trials=2, countdown_s=10, time_cap_s=25.0)
     with live_server(tmp_path, protocol=protocol, world="kinematic", pool_size=2) as srv:
         env = {k: v for k, v in os.environ.items() if k != "MERGE_STUDY_DB_URL"}
         cli = subprocess.Popen([sys.executable, "-m", "server", "bot", "--url", srv.base + srv.study_link,
@@ -116,7 +118,9 @@ def test_a_withdrawn_participant_ends_its_bot_cleanly_and_the_other_bots_go_on(t
                 if token is None:
                     time.sleep(0.05)
             db.dispose()
-            assert token is not None, "no drive began"
+            if token is None:
+                cli.kill()
+                pytest.fail(f"no drive began (bot exit {cli.poll()}): {cli.communicate()[1][-2000:]}")
             r = httpx.post(f"{srv.base}/api/p/{token}/withdraw", json={"confirm": True}, timeout=30)
             assert r.status_code == 200 and r.json()["step"] == "withdrawn", r.text
             out, err = cli.communicate(timeout=400)
