@@ -105,12 +105,14 @@ def protocol_json(protocol: Protocol) -> str:
     """Canonical JSON of a protocol, texts included: what is stored and hashed.
 
     The optional sections added after protocols were first stored (`dataset`, `preregistration`,
-    `languages`) are
+    `languages`, `pairing`; and `conditions.partners` while it is the paper's ["robot"]) are
     left out while unset, so a protocol without them has the same JSON, and hash, as before they existed."""
     data = protocol.model_dump(mode="json")
-    for section in ("dataset", "preregistration", "languages"):
+    for section in ("dataset", "preregistration", "languages", "pairing"):
         if data.get(section) is None:
             data.pop(section, None)
+    if data.get("conditions", {}).get("partners") == ["robot"]:  # the paper's: left out (issue 29)
+        data["conditions"].pop("partners")
     return json.dumps(data, sort_keys=True, separators=(",", ":"))
 
 

@@ -7,7 +7,10 @@ the view between participants, the participant's stored view: `between_view` of 
 
 The view (`[view]`) is drawn from a stream of its own (`_rng(seed, key + ":view")`), so a protocol
 with a fixed view gets exactly the trials it had before views existed, and adding a view factor
-leaves every participant's conditions and start states as they were.
+leaves every participant's conditions and start states as they were. The partner factor
+(`[conditions] partners`, issue 29) likewise: drawn on `_rng(seed, key + ":partner")` after the rest, so a
+protocol with the robot only (the paper) gets exactly its trials, and one with human partners keeps each
+participant's conditions, start states and views as the same protocol without them.
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ class TrialSpec:
     # robot's alpha at the start of the drive: the rule applied to the prior mean (fixed: its alpha).
     adaptive: str | None = None
     view: str = "top-down"  # "top-down" or "first-person" (study_protocol.schema.VIEWS)
+    # who drives the other car: "robot" (the paper), or "human": another participant, paired in the lobby
+    # (server/runtime/lobby.py); the condition's alpha is then the robot's should the trial fall back to it
+    partner: str = "robot"
 
     @property
     def human_goal(self) -> int:
@@ -159,10 +165,58 @@ def _with_views(protocol: Protocol, study_seed: int, participant_key: str, rng: 
     return conds, views, [first_met[i % len(first_met)] for i in range(n_practice)]
 
 
+def between_partner(protocol: Protocol, study_seed: int, ordinal: int) -> str:
+    """The partner kind of the study's participant number ``ordinal`` (0 = the first to join) with
+    [pairing] design "between": permuted blocks over conditions.partners in join order, as
+    `between_view` (a stream of its own). For other designs (and robot-only protocols): None's stand-in,
+    partners[0]."""
+    partners = protocol.conditions.partners
+    if not protocol.human_partners or protocol.pairing_settings.design != "between":
+        return partners[0]
+    if ordinal < 0:
+        raise ValueError(f"participant ordinal {ordinal} is negative")
+    block, position = divmod(int(ordinal), len(partners))
+    order = _rng(study_seed, f"partner-block:{block}").permutation(len(partners))
+    return partners[int(order[position])]
+
+
+def _partners(protocol: Protocol, study_seed: int, participant_key: str, n: int,
+              participant_partner: str | None) -> list[str]:
+    """The partner kinds of the n analysed trials. Within: each kind n // len(partners) times, the
+    remainder drawn without replacement, order shuffled (as the views); between: the participant's own
+    kind for all (stored at join; drawn from the key when not given, for headless tools)."""
+    partners = protocol.conditions.partners
+    if partners == ["robot"]:
+        return ["robot"] * n
+    prng = _rng(study_seed, participant_key + ":partner")
+    if protocol.pairing_settings.design == "between":
+        if participant_partner is None:
+            participant_partner = partners[int(prng.integers(0, len(partners)))]
+        if participant_partner not in partners:
+            raise ValueError(f"partner {participant_partner!r} is not one of the protocol's partners {partners}")
+        return [participant_partner] * n
+    reps, rest = divmod(n, len(partners))
+    chosen = list(range(len(partners))) * reps + [int(i) for i in prng.choice(len(partners), size=rest,
+                                                                             replace=False)]
+    return [partners[chosen[i]] for i in prng.permutation(len(chosen))]
+
+
 def schedule_for(protocol: Protocol, study_seed: int, participant_key: str, *,
-                 participant_view: str | None = None) -> list[TrialSpec]:
+                 participant_view: str | None = None, participant_partner: str | None = None) -> list[TrialSpec]:
     """Practice trials first (index 0..), then the analysed trials, in the order they are run.
-    ``participant_view``: the participant's stored view in a design with the view between participants."""
+    ``participant_view``: the participant's stored view in a design with the view between participants;
+    ``participant_partner``: their stored partner kind with [pairing] design "between"."""
+    trials = _schedule_for(protocol, study_seed, participant_key, participant_view)
+    if protocol.conditions.partners == ["robot"]:
+        return trials
+    n_practice = protocol.schedule.practice_trials
+    kinds = _partners(protocol, study_seed, participant_key, len(trials) - n_practice, participant_partner)
+    return trials[:n_practice] + [replace(spec, partner=kind) for spec, kind in zip(trials[n_practice:], kinds,
+                                                                                    strict=True)]
+
+
+def _schedule_for(protocol: Protocol, study_seed: int, participant_key: str,
+                  participant_view: str | None) -> list[TrialSpec]:
     rng = _rng(study_seed, participant_key)
     conds, views, practice_views = _with_views(protocol, study_seed, participant_key, rng, participant_view)
     trials: list[TrialSpec] = []

@@ -142,6 +142,13 @@ class Conditions(_Strict):
     road_lengths_m: list[float] = Field(default=[100.0, 200.0], min_length=1)
     alphas: list[float] = Field(default=[0.0, 0.2, 0.4, 0.6, 0.8, 1.0], min_length=1)
     adaptive: list[Adaptive] = Field(default=[], description="adaptive robots, each crossed with every road length")
+    # Who drives the other car (issue 29): the robot (the paper) or another participant ("human": the
+    # pair's drive, [pairing]). A factor of its own, drawn on a stream of its own (study_protocol/schedule.py)
+    # and not crossed into `all()`: a human-partner trial keeps its drawn condition, whose alpha is the robot's
+    # should the trial fall back to it. Left out of the canonical JSON while ["robot"] (loader.py).
+    partners: list[Literal["robot", "human"]] = Field(
+        default=["robot"], min_length=1, description='who drives the other car: "robot" (the paper) and/or '
+        '"human" (another participant, paired in the lobby: [pairing])')
 
     @field_validator("road_lengths_m")
     @classmethod
@@ -161,6 +168,13 @@ class Conditions(_Strict):
                 raise ValueError(f"alpha {v} is outside [0, 1]")
         if len(set(values)) != len(values):
             raise ValueError("alphas repeat")
+        return values
+
+    @field_validator("partners")
+    @classmethod
+    def _partners_distinct(cls, values: list[str]) -> list[str]:
+        if len(set(values)) != len(values):
+            raise ValueError("conditions.partners repeat")
         return values
 
     @field_validator("adaptive")
@@ -221,6 +235,37 @@ class Schedule(_Strict):
 
 
 VIEWS = ("top-down", "first-person", "vr")
+PARTNERS = ("robot", "human")
+# what a participant's trial row says of the other car's driver: the robot, another participant, or the
+# robot because no partner came within [pairing] timeout_s (a human-partner trial fallen back)
+PARTNER_KINDS = ("robot", "human", "fallback")
+DEFAULT_CONSENT_NOTICE = "Another participant, a real person, may drive the other car in some of your drives."
+
+
+class Pairing(_Strict):
+    """Human-partner trials (`[conditions] partners` with "human", issue 29): two participants who reach
+    such a trial are paired in the server's lobby (server/runtime/lobby.py) and drive one world, one car
+    each; the second to arrive drives the "robot" car. Practice trials are always with the robot."""
+
+    design: Literal["within", "between"] = Field(
+        "within", description="within: each participant drives with every partner kind of conditions.partners, "
+        "balanced over their analysed trials; between: each participant has one partner kind for all "
+        "analysed trials, balanced over participants in join order")
+    timeout_s: float = Field(60.0, gt=0, le=3600, description="a participant waits this long in the lobby "
+                             "for a partner; then the trial is driven with the robot (recorded: fallback) [s]")
+    on_partner_lost: Literal["robot", "abort"] = Field(
+        "robot", description="a partner who disconnects (past partner_grace_s) or withdraws mid-drive: robot, the "
+        "robot planner drives their car from that tick on and the other participant drives on; abort, the "
+        "drive is stored aborted and both go on to their next trial")
+    partner_grace_s: float = Field(
+        15.0, ge=0, le=600, description="how long the pair's drive waits, paused, for a participant whose socket "
+        "dropped (at most trial.grace_period_s) before on_partner_lost applies [s]")
+    # The consent text must tell participants that another person may drive the other car: each offered
+    # language's consent text must contain its sentence here (checked at load; "en" has a default).
+    consent_notice: dict[str, str] = Field(
+        default_factory=lambda: {"en": DEFAULT_CONSENT_NOTICE},
+        description="per language, the sentence the consent text must contain (another person may drive the "
+        "other car)")
 
 
 class FirstPerson(_Strict):
@@ -566,6 +611,9 @@ class Protocol(_Strict):
     # None (left out): English only (the plain texts and [[questionnaire]]); left out of the canonical JSON
     # while None, like `dataset`.
     languages: Languages | None = None
+    # None (left out): the defaults, `Pairing()`, used only when conditions.partners has "human"; left out of
+    # the canonical JSON while None, like `dataset`.
+    pairing: Pairing | None = None
     # Markdown contents, filled in by the loader from `texts`; not written in the TOML file.
     text_content: dict[str, str] = Field(default_factory=dict)
 
@@ -610,6 +658,7 @@ class Protocol(_Strict):
                 unknown = [qid for qid in wording if qid not in {q.id for q in self.questionnaire}]
                 if unknown:
                     raise ValueError(f"languages.questionnaire.{lang}: no question {', '.join(map(repr, unknown))}")
+        self._check_pairing()
         if self.preregistration is not None:
             allowed = report_tests(self)
             unknown = [t for t in self.preregistration.planned_tests if t not in allowed]
@@ -618,6 +667,44 @@ class Protocol(_Strict):
                                  f"{'is' if len(unknown) == 1 else 'are'} not one of the report's tests; the "
                                  f"allowed ones are: {', '.join(allowed)}")
         return self
+
+    def _check_pairing(self) -> None:
+        """Human partners need a consent text that says so (in every offered language) and, between
+        participants, both partner kinds; [pairing] without human partners is a mistake."""
+        partners = self.conditions.partners
+        if "human" not in partners:
+            if self.pairing is not None:
+                raise ValueError('pairing: is set but conditions.partners has no "human"')
+            return
+        pairing = self.pairing_settings
+        if pairing.design == "between" and len(partners) < 2:
+            raise ValueError('pairing.design "between" needs both partner kinds in conditions.partners')
+        if pairing.partner_grace_s > self.trial.grace_period_s:
+            raise ValueError(f"pairing.partner_grace_s {pairing.partner_grace_s:g} exceeds trial.grace_period_s "
+                             f"{self.trial.grace_period_s:g}")
+        if not self.text_content:  # a protocol built in code, without its texts: nothing to check
+            return
+        settings = self.language_settings
+        for lang in settings.offered:
+            notice = pairing.consent_notice.get(lang)
+            if notice is None:
+                raise ValueError(f"pairing.consent_notice.{lang}: human partners need the consent text's sentence "
+                                 f"in {lang!r} (that another person may drive the other car)")
+            text = self.text_in("consent", lang)
+            if notice not in " ".join(text.split()):
+                raise ValueError(f"texts.consent ({lang}): with human partners (conditions.partners has \"human\") "
+                                 f"the consent text must tell participants that another person may drive the other "
+                                 f"car: it must contain pairing.consent_notice.{lang}, {notice!r}")
+
+    @property
+    def pairing_settings(self) -> Pairing:
+        """The [pairing] section, or its defaults when the protocol has none."""
+        return self.pairing if self.pairing is not None else Pairing()
+
+    @property
+    def human_partners(self) -> bool:
+        """Whether some trials are driven with another participant (conditions.partners has "human")."""
+        return "human" in self.conditions.partners
 
     @property
     def dataset_info(self) -> Dataset:

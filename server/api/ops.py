@@ -77,6 +77,13 @@ def timing(request: Request) -> dict:
     return request.app.state.sessions.timing.summary()
 
 
+@router.get("/lobby")
+def lobby(request: Request) -> dict:
+    """This node's lobby of human partners (issue 29): waiting now, pairs formed, fallbacks to the robot at
+    the timeout, waits left by their page; the waits' p50/p95/max [s]."""
+    return request.app.state.sessions.lobby.summary()
+
+
 @router.post("/timing/reset")
 def timing_reset(request: Request) -> dict:
     """The figures so far (as `GET /api/ops/timing`), then start counting again."""

@@ -17,6 +17,13 @@ socket (5 s; no limit while `paused`) is retried with the page's back-off (0.5, 
 network errors and 5xx replies; a bot gives up after 12 failures in a row, where a person would keep
 trying. Close 4000 (replaced by another connection) and 4404 (unknown participant) stop it.
 
+At a human-partner trial (issue 29) the server holds the socket in its lobby, sending `lobby` every second
+(which keeps the silence timeout away), until another participant arrives (the `hello` says
+`"partner": "human"`) or the lobby's timeout passes (`partner`, kind robot: the drive is with the robot). A
+bot paired second drives the drive's "robot" car: the server mirrors its hello and frames (its car is
+`human`), so it drives as in any trial. `partner_left` (the partner left: the robot drives their car, or
+the drive ends aborted) is recorded in the trial's log.
+
 A participant who left the study (step `withdrawn`: they withdrew, or `removed`: the experimenter
 deleted their data) ends the bot's session where it is, as an end of the study and not an error: the
 drive running then is closed with 4411 and stored aborted by the server, the bot fetches the state and
@@ -55,6 +62,7 @@ from server.bots.response import Answers, ResponseModel, TrackPoint, demographic
 from server.bots.virtual import HumanSpec
 from server.db.inputlog import MAX_CLOCK_SAMPLES, key_events_between
 from server.runtime.keys import KEY_NAMES
+from server.runtime.lobby import LOBBY_EVERY_S
 from server.sim.model import CarState, TaskModel
 from server.sim.trial import Observation
 from study_protocol.schema import Protocol, Question
@@ -104,6 +112,11 @@ class TrialLog:
     keys_sent: int = 0
     connections: int = 0
     answers: Answers | None = None
+    # human partners (issue 29): "human" (paired: the hello said so), "robot" (fell back after the lobby's
+    # timeout), None (a robot trial); the last wait the lobby reported [s]; what followed a partner's leaving
+    partner: str | None = None
+    lobby_s: float | None = None
+    partner_left: str | None = None
 
 
 @dataclass
@@ -205,6 +218,8 @@ class SessionBot:
         self._clock_pings: list[dict] = []  # this drive's round trips (ClockPingIn)
         self._key_events = 0  # key events sent in this drive
         self._trials: dict[int, TrialLog] = {}
+        self._lobby: float | None = None  # the last wait the lobby reported on this connection [s]
+        self._fell_back = False  # the lobby's timeout passed: this drive is with the robot
         self._tracks: dict[int, tuple[dict, list[TrackPoint]]] = {}
 
     # --- HTTP ---------------------------------------------------------------------------------
@@ -461,6 +476,13 @@ class SessionBot:
                     if kind == "hello":
                         hello_seen = True
                         self._on_hello(msg)
+                        log = self._drive.log
+                        log.lobby_s = self._lobby if self._lobby is not None else log.lobby_s
+                        if msg.get("partner") == "human":
+                            log.partner = "human"
+                        elif self._fell_back:
+                            log.partner = "robot"
+                        self._lobby, self._fell_back = None, False
                         if pinger is not None:
                             pinger.cancel()
                         pinger = asyncio.create_task(self._ping(ws))
@@ -471,6 +493,13 @@ class SessionBot:
                             await self._send_keys(ws, held)
                     elif kind == "pong":
                         self._on_pong(msg)
+                    elif kind == "lobby":
+                        self._lobby = float(msg.get("waiting_s") or 0.0)
+                        timeout = max(SILENCE_TIMEOUT_S, 2 * LOBBY_EVERY_S)
+                    elif kind == "partner":
+                        self._fell_back = True
+                    elif kind == "partner_left" and self._drive is not None:
+                        self._drive.log.partner_left = msg.get("then")
                     elif kind == "paused":
                         timeout = float(msg.get("grace_s") or 60.0) + PAUSED_SLACK_S
                     elif kind == "trial_end":

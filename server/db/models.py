@@ -51,7 +51,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from server import provenance
 from server.sim.attribution import CAUSES
 from server.sim.trial import OUTCOMES
-from study_protocol.schema import VIEWS
+from study_protocol.schema import PARTNER_KINDS, PARTNERS, VIEWS
 
 STUDY_STATUSES: tuple[str, ...] = ("open", "paused", "closed")
 WORLDS: tuple[str, ...] = ("sumo", "kinematic")
@@ -137,6 +137,7 @@ class Participant(Base):
         CheckConstraint("age IS NULL OR (age >= 0 AND age <= 150)", name="age"),
         CheckConstraint("current_trial_index >= 0", name="current_trial_index"),
         CheckConstraint("view IS NULL OR " + _in("view", VIEWS), name="view"),
+        CheckConstraint("partner IS NULL OR " + _in("partner", PARTNERS), name="partner"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -170,9 +171,13 @@ class Participant(Base):
     # The language the participant's pages are in (one of the protocol's languages, e.g. "de"; chosen at
     # join: the protocol's fixed one, the link's ?lang=, else the browser's Accept-Language); NULL before.
     language: Mapped[str | None] = mapped_column(String(16))
+    # The participant's partner kind ("robot" or "human") with [pairing] design "between" (study_protocol.
+    # schedule.between_partner of their join order, drawn when they join); NULL in every other design.
+    partner: Mapped[str | None] = mapped_column(String(16))
 
     study: Mapped[Study] = relationship(back_populates="participants")
-    trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.index")
+    trials: Mapped[list[Trial]] = relationship(back_populates="participant", order_by="Trial.index",
+                                               foreign_keys="Trial.participant_id")
 
     def __repr__(self) -> str:
         return f"Participant(id={self.id}, public_id={self.public_id!r}, step={self.step!r})"
@@ -187,6 +192,7 @@ class Trial(Base):
         CheckConstraint("collision_cause IS NULL OR " + _in("collision_cause", CAUSES), name="collision_cause"),
         CheckConstraint('"index" >= 0', name="index"),
         CheckConstraint(_in("view", VIEWS), name="view"),
+        CheckConstraint(_in("partner", PARTNER_KINDS), name="partner"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -238,8 +244,25 @@ class Trial(Base):
     # mapping (JSON: gamepad id, axis and buttons, thresholds, dead zones); NULL for bots and older trials.
     input_device: Mapped[str | None] = mapped_column(String(16))
     input_mapping: Mapped[str | None] = mapped_column(Text)
+    # Who drove the other car (issue 29): "robot" (the paper), "human" (another participant: the pair's
+    # drive) or "fallback" (a human-partner trial driven with the robot: no partner within the lobby's
+    # timeout). A pair's drive has ONE record of ticks: the first to arrive drove the "human" car and its
+    # row holds the ticks (both participants' keys: ticks.keys and ticks.partner_keys); the second drove
+    # the "robot" car and its row points there (`drive_trial_id`), with the drive's start state seen from
+    # its side (human and robot swapped) and the drive's outcome and measures copied when it ends.
+    partner: Mapped[str] = mapped_column(String(16), default="robot", server_default="robot")
+    # the other participant's id (participants.id; no foreign key: trials join participants by participant_id
+    # alone, and a partner's deleted data leave their tombstone row)
+    partner_participant_id: Mapped[int | None] = mapped_column(Integer)
+    drive_trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id", ondelete="SET NULL"))
+    # The tick from which the robot planner drove the partner's car (the partner disconnected past the
+    # grace period or withdrew; [pairing] on_partner_lost = "robot"), or at which the drive was aborted.
+    partner_left_tick: Mapped[int | None] = mapped_column(Integer)
+    # The tick at which this row's own participant left the pair's drive (their car driven on by the robot)
+    left_tick: Mapped[int | None] = mapped_column(Integer)
+    lobby_wait_s: Mapped[float | None] = mapped_column(Double)  # [s] in the lobby before pairing or fallback
 
-    participant: Mapped[Participant] = relationship(back_populates="trials")
+    participant: Mapped[Participant] = relationship(back_populates="trials", foreign_keys=[participant_id])
     response: Mapped[Response | None] = relationship(back_populates="trial")
 
     @property
@@ -268,6 +291,8 @@ class Tick(Base):
     human_action: Mapped[str | None] = mapped_column(String(16))  # NULL at tick 0 and once the car left
     robot_action: Mapped[str | None] = mapped_column(String(16))
     keys: Mapped[str] = mapped_column(String(64), default="")  # keys held, e.g. "up+left"
+    # the keys the second participant of a pair's drive held (they drove the "robot" car); NULL: the robot drove
+    partner_keys: Mapped[str | None] = mapped_column(String(64))
     human_reward: Mapped[float] = mapped_column(Double)  # reward earned by this step
     robot_reward: Mapped[float] = mapped_column(Double)
     collision: Mapped[bool] = mapped_column(Boolean)  # the task model's footprint test

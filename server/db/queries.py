@@ -76,7 +76,7 @@ from server.sim.model import CarState, TaskModel
 from server.sim.trial import OUTCOMES, TrialResult
 from server.sim.trial import Tick as SimTick
 from study_protocol.loader import protocol_from_json, protocol_hash, protocol_json
-from study_protocol.schedule import TrialSpec, between_view, schedule_for, start_alpha
+from study_protocol.schedule import TrialSpec, between_partner, between_view, schedule_for, start_alpha
 from study_protocol.schema import Protocol, Question
 
 ANSWER_COLUMNS: tuple[str, ...] = ("q1", "q2")  # the protocol's first and second question, in order
@@ -115,8 +115,9 @@ def _protocol(text: str) -> Protocol:
 
 
 @functools.lru_cache(maxsize=1024)
-def _schedule(text: str, seed: int, key: str, view: str | None = None) -> tuple[TrialSpec, ...]:
-    return tuple(schedule_for(_protocol(text), seed, key, participant_view=view))
+def _schedule(text: str, seed: int, key: str, view: str | None = None,
+              partner: str | None = None) -> tuple[TrialSpec, ...]:
+    return tuple(schedule_for(_protocol(text), seed, key, participant_view=view, participant_partner=partner))
 
 
 def questions(protocol: Protocol) -> dict[str, Question]:
@@ -185,13 +186,17 @@ def create_participant(s: Session, study: Study, *, label: str | None = None, ex
         if participant_by_external_id(s, study, external_id) is not None:
             raise DuplicateParticipant(f"external id {external_id!r} already joined study {study.id}")
     protocol = get_protocol(study)
-    view = None
-    if protocol.view.design == "between":
-        # join order within the study: permuted blocks keep the views balanced over participants
+    view = partner = None
+    between_partners = protocol.human_partners and protocol.pairing_settings.design == "between"
+    if protocol.view.design == "between" or between_partners:
+        # join order within the study: permuted blocks keep the views (partners) balanced over participants
         ordinal = s.scalar(select(func.count()).select_from(Participant).where(Participant.study_id == study.id))
-        view = between_view(protocol, int(study.seed), int(ordinal or 0))
+        if protocol.view.design == "between":
+            view = between_view(protocol, int(study.seed), int(ordinal or 0))
+        if between_partners:
+            partner = between_partner(protocol, int(study.seed), int(ordinal or 0))
     p = Participant(study=study, label=label, external_id=external_id, simulated=bool(simulated), pilot=bool(pilot),
-                    human_alpha=None if human_alpha is None else float(human_alpha), view=view,
+                    human_alpha=None if human_alpha is None else float(human_alpha), view=view, partner=partner,
                     human_params=None if human_params is None else json.dumps(human_params, sort_keys=True,
                                                                               allow_nan=False))
     s.add(p)
@@ -269,7 +274,8 @@ def touch(s: Session, participant: Participant) -> None:
 def schedule_of(participant: Participant) -> list[TrialSpec]:
     """The participant's trials in order (practice first), regenerated from the stored seed and key."""
     study = participant.study
-    return list(_schedule(study.protocol_json, int(study.seed), participant.public_id, participant.view))
+    return list(_schedule(study.protocol_json, int(study.seed), participant.public_id, participant.view,
+                          participant.partner))
 
 
 # --- trials ------------------------------------------------------------------------------------
@@ -295,7 +301,7 @@ def start_trial(s: Session, participant: Participant, spec: TrialSpec, *, planne
             robot_colour=spec.robot_colour, human_lane=int(spec.human_lane), robot_lane=int(spec.robot_lane),
             human_speed_mps=float(spec.human_speed_mps), robot_speed_mps=float(spec.robot_speed_mps),
             planner_mode=planner_mode, safety=safety, world=world, view=spec.view, started_at=utcnow(),
-            node_id=node_id,
+            node_id=node_id, partner=spec.partner,
             tiebreak_seed=None if tiebreak_seed is None else int(tiebreak_seed),
             planner_budget_s=None if planner_budget_s is None else float(planner_budget_s),
         ).on_conflict_do_nothing(index_elements=["participant_id", "index"])
@@ -327,7 +333,8 @@ def tick_row(trial_id: int, tick: SimTick) -> dict:
         row[f"{agent}_action"] = getattr(tick, f"{agent}_action")
         row[f"{agent}_reward"] = float(getattr(tick, f"{agent}_reward"))
     planner = tick.planner or {}
-    row.update(keys=tick.keys or "", collision=bool(tick.collision), world_collision=bool(tick.world_collision),
+    row.update(keys=tick.keys or "", partner_keys=tick.partner_keys, collision=bool(tick.collision),
+               world_collision=bool(tick.world_collision),
                planner_value=_opt_float(planner.get("value")),
                planner_elapsed_ms=_opt_float(planner.get("elapsed_ms")),
                planner_exact=_opt_bool(planner.get("exact")), planner_nodes=_opt_int(planner.get("nodes")),
@@ -415,6 +422,53 @@ def finish_trial(s: Session, trial_id: int, result: TrialResult | None, *, outco
         raise TrialAlreadyEnded(f"trial {trial_id} (index {trial.index}) already ended as {trial.outcome!r}; "
                                 f"not changed to {final!r}")
     return trial
+
+
+# a pair's drive (issue 29), seen from the second participant's side: the two cars swapped
+_SWAPPED = (("human_success", "robot_success"), ("human_merge_time_s", "robot_merge_time_s"),
+            ("human_reward", "robot_reward"))
+_SHARED = ("collision", "duration_s", "min_ttc_s", "min_time_headway_s", "pet_s", "min_lateral_gap_m",
+           "min_longitudinal_gap_m", "max_drac_mps2")
+_CAUSE_SWAPPED = {"robot": "human", "human": "robot", "both": "both", None: None}
+
+
+def end_linked_trials(s: Session, drive: Trial) -> list[Trial]:
+    """End the rows that share `drive`'s record of ticks (the second participant of a pair's drive:
+    `drive_trial_id`), with its outcome and measures seen from their side (human and robot swapped),
+    in the caller's transaction. Returns the rows ended now."""
+    rows = s.scalars(select(Trial).where(Trial.drive_trial_id == drive.id, Trial.outcome.is_(None))).all()
+    for row in rows:
+        values = {c: getattr(drive, c) for c in _SHARED}
+        for a, b in _SWAPPED:
+            values[a], values[b] = getattr(drive, b), getattr(drive, a)
+        values["collision_cause"] = _CAUSE_SWAPPED.get(drive.collision_cause, drive.collision_cause)
+        s.execute(update(Trial).where(Trial.id == row.id, Trial.outcome.is_(None))
+                  .values(outcome=drive.outcome, ended_at=utcnow(), **values)
+                  .execution_options(synchronize_session=False))
+        s.refresh(row)
+    return list(rows)
+
+
+def pair_trials(s: Session, host_trial_id: int, guest_trial_id: int, *, host_wait_s: float,
+                guest_wait_s: float) -> None:
+    """Two participants paired in the lobby (issue 29): the first's row (`host`) holds the drive; the
+    second's points at it and takes its start state seen from the second's side (its car is the drive's
+    "robot" car: lanes and speeds swapped; the other car's colour is the drive's robot colour)."""
+    host, guest = s.get(Trial, host_trial_id), s.get(Trial, guest_trial_id)
+    host.partner, host.partner_participant_id, host.lobby_wait_s = "human", guest.participant_id, float(host_wait_s)
+    guest.partner, guest.partner_participant_id, guest.lobby_wait_s = "human", host.participant_id, float(guest_wait_s)
+    guest.drive_trial_id = host.id
+    for column in ("road_length_m", "alpha", "adaptive_rule", "seed", "robot_colour", "planner_mode", "safety",
+                   "tiebreak_seed", "planner_budget_s", "world", "node_id"):
+        setattr(guest, column, getattr(host, column))
+    guest.human_lane, guest.robot_lane = host.robot_lane, host.human_lane
+    guest.human_speed_mps, guest.robot_speed_mps = host.robot_speed_mps, host.human_speed_mps
+
+
+def fall_back(s: Session, trial_id: int, wait_s: float) -> None:
+    """A human-partner trial that found no partner within the lobby's timeout: driven with the robot."""
+    trial = s.get(Trial, trial_id)
+    trial.partner, trial.lobby_wait_s = "fallback", float(wait_s)
 
 
 @dataclass(frozen=True)

@@ -133,22 +133,33 @@ def end_trial(s: Session, trial_id: int, result=None, *, outcome: str | None = N
     stores an outcome (the worker, the relay, start-up recovery) moves the step with it, so a crash
     can never leave a participant at a trial that has ended."""
     trial = queries.finish_trial(s, trial_id, result, outcome=outcome)
-    p = trial.participant
-    if trial.outcome == "aborted" and p.step == TRIAL and p.current_trial_index == trial.index:
-        queries.log_event(s, p, "abort", reason, trial=trial)
-    trial_over(s, p, trial.index, trial.outcome)
+    rows = [trial, *queries.end_linked_trials(s, trial)]  # a pair's drive: the second participant's row too
+    for row in rows:
+        p = row.participant
+        if row.outcome == "aborted" and p.step == TRIAL and p.current_trial_index == row.index:
+            queries.log_event(s, p, "abort", reason, trial=row)
+        trial_over(s, p, row.index, row.outcome, left=row.left_tick is not None)
     return trial
 
 
-def trial_over(s: Session, p: Participant, trial_index: int, outcome: str) -> None:
-    """The worker stored the trial's end: ask the questions, or skip them for an aborted trial."""
+def trial_over(s: Session, p: Participant, trial_index: int, outcome: str, *, left: bool = False) -> None:
+    """The worker stored the trial's end: ask the questions, or skip them for an aborted trial (and for
+    a participant who left a pair's drive that went on without them: `left`)."""
     if p.step != TRIAL or p.current_trial_index != trial_index:
         return  # already moved on (a late message after a restart)
     _touch(p)
-    if outcome == "aborted":
+    if outcome == "aborted" or left:
         _advance(s, p)
     else:
         p.step = QUESTIONS
+
+
+def left_drive(s: Session, p: Participant, trial: Trial) -> None:
+    """A participant who left a pair's drive (its `left_tick` was stored after the drive's end moved
+    them to the questions): skip the questions of a drive they did not finish."""
+    if p.step == QUESTIONS and p.current_trial_index == trial.index and trial.response is None:
+        _touch(p)
+        _advance(s, p)
 
 
 def answer(s: Session, p: Participant, *, trial_index: int, q1: int, q2: int, response_time_s: float | None) -> None:

@@ -23,6 +23,9 @@ class RunTrial:
     # where in each tick this drive's ticks fall [s, 0 <= phase < dt] on the machine's monotonic clock:
     # the node spreads its drives over the tick so that their planner calls do not all start at once
     phase_s: float = 0.0
+    # a pair's drive (issue 29): the second participant's keys (Keys with partner=True) drive the "robot"
+    # car instead of the planner, until a TakeOver hands a car to the robot planner
+    pair: bool = False
 
 
 @dataclass(frozen=True)
@@ -31,6 +34,7 @@ class Keys:
     down: bool = False
     left: bool = False
     right: bool = False
+    partner: bool = False  # a pair's drive: the keys of the participant who drives the "robot" car
 
     def as_dict(self) -> dict[str, bool]:
         return {"up": self.up, "down": self.down, "left": self.left, "right": self.right}
@@ -54,6 +58,14 @@ class Abort:
 @dataclass(frozen=True)
 class Stop:
     pass
+
+
+@dataclass(frozen=True)
+class TakeOver:
+    """A pair's drive: the participant of `car` ("human" or "robot") left; the robot planner drives that
+    car from the next tick on."""
+
+    car: str
 
 
 # --- worker -> server ---------------------------------------------------------------------------
@@ -86,6 +98,15 @@ class TrialEnded:
     outcome: str  # completed / collision / timeout / aborted
     result: dict | None = None
     stats: dict = field(default_factory=dict)  # tick lateness and planner timing of the trial
+
+
+@dataclass(frozen=True)
+class TookOver:
+    """A pair's drive: the robot planner drove `car` from tick `tick` on (the answer to TakeOver)."""
+
+    trial_id: int
+    car: str
+    tick: int
 
 
 @dataclass(frozen=True)

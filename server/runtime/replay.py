@@ -70,12 +70,17 @@ TRIAL_COLUMNS: dict[str, str] = {
     "started_at": NEITHER, "ended_at": NEITHER, "node_id": NEITHER,
     # what the participant drove with (issue 28): a record of the page; the keys it made are the input
     "input_device": NEITHER, "input_mapping": NEITHER,
+    # who drove the other car (issue 29): a robot trial ("robot", or "fallback": the robot after the lobby's
+    # timeout) is replayed as any; a pair's drive ("human") is refused (its robot car was driven by keys)
+    "partner": NEITHER, "partner_participant_id": NEITHER, "drive_trial_id": NEITHER,
+    "partner_left_tick": NEITHER, "left_tick": NEITHER, "lobby_wait_s": NEITHER,
 }
 
 # Every stored column of `ticks`, classified.
 TICK_COLUMNS: dict[str, str] = {
     "trial_id": NEITHER, "tick": NEITHER,  # the row's key (the ticks must run 0, 1, 2, ... without a gap)
     "keys": INPUT,  # the human's action (a trial stored without keys: human_action is its input)
+    "partner_keys": NEITHER,  # a pair's drive only (issue 29), which is not replayed
     "t": OUTPUT, "human_y": OUTPUT, "human_x": OUTPUT, "human_v": OUTPUT, "human_lane": OUTPUT,
     "robot_y": OUTPUT, "robot_x": OUTPUT, "robot_v": OUTPUT, "robot_lane": OUTPUT,
     "human_action": OUTPUT, "robot_action": OUTPUT, "human_reward": OUTPUT, "robot_reward": OUTPUT,
@@ -220,6 +225,10 @@ def load_stored(db: Database, trial_id: int) -> StoredTrial:
         trial = s.get(Trial, trial_id)
         if trial is None:
             raise ReplayError(f"no trial with id {trial_id}")
+        if trial.partner == "human":  # issue 29: the other car was a second participant's keys
+            where = "" if trial.drive_trial_id is None else f" (its drive's ticks are trial {trial.drive_trial_id}'s)"
+            raise ReplayError(f"trial {trial_id} was driven with a human partner{where}: a pair's drive is not "
+                              f"replayed (its other car was driven by a second participant's keys)")
         study: Study = trial.participant.study
         protocol = protocol_from_json(study.protocol_json)
         if protocol_hash(protocol) != study.protocol_hash:

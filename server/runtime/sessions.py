@@ -11,6 +11,15 @@ other nodes are fed over the bus (server/runtime/bus.py): `remote_watchers` on t
 `remote_spectators` on the watching side. A participant whose open trial belongs to a node that is
 alive is told to try again (close 1013); one whose node is dead has that trial stored aborted here and
 drives the next one.
+
+Human partners (issue 29): a participant at a human-partner trial waits in this node's lobby
+(server/runtime/lobby.py, `lobby`) until another participant of the study arrives at one; the pair's
+drive runs on ONE worker (RunTrial.pair): the one who waited drives the "human" car and owns the worker,
+the arrival the "robot" car by its keys (Keys.partner), each with a LiveTrial of its own (`pair` links
+them), each seeing their own car as "you" (the second's hello and frames mirrored: `mirror_frame`). A
+participant still alone after `[pairing] timeout_s` drives with the robot ("fallback"). A pair member's
+dropped socket pauses the drive for `[pairing] partner_grace_s`; then, by `on_partner_lost`, the robot
+planner takes their car over (TakeOver) and the other drives on, or the drive is stored aborted.
 """
 
 from __future__ import annotations
@@ -20,7 +29,7 @@ import json
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from sqlalchemy import delete, select
 from starlette.websockets import WebSocket, WebSocketState
@@ -30,6 +39,7 @@ from server.db.inputlog import MAX_KEY_EVENTS_PER_TRIAL
 from server.db.models import KeyEvent, LiveSession, Node, Participant, Trial, heartbeat_fresh, utcnow
 from server.runtime import flow
 from server.runtime import messages as m
+from server.runtime.lobby import LOBBY_EVERY_S, Lobby
 from server.runtime.pool import WorkerHandle, WorkerPool
 from server.runtime.worker import live_budget_s
 from study_protocol.loader import protocol_json
@@ -54,9 +64,9 @@ class LiveTrial:
     trial_id: int
     spec: TrialSpec
     protocol: Protocol
-    worker: WorkerHandle
+    worker: WorkerHandle | None  # None while in the lobby (state "lobby")
     ws: WebSocket | None = None
-    state: str = "countdown"  # countdown / running / paused / ended
+    state: str = "countdown"  # lobby / countdown / running / paused / ended
     last_frame: dict | None = None
     last_estimate: dict | None = None  # the spectators' estimate of the last frame (never the participant's)
     started_at: float = field(default_factory=time.time)
@@ -77,10 +87,25 @@ class LiveTrial:
     # trial stays "gamepad") and the mapping's JSON; None until the page says (bots, older pages)
     input_device: str | None = None
     input_mapping: str | None = None
+    # human partners (issue 29): the study (the lobby pairs within it), when the lobby was entered, the task
+    # that tells the page how long it waits and falls back at the timeout; in a pair's drive the car this
+    # participant drives ("human": the one who waited, owner of the worker; "robot": the arrival), the other
+    # participant's LiveTrial, and whether this one left the drive (their car driven by the robot since)
+    study_id: int = 0
+    lobby_since: float = 0.0
+    lobby_task: asyncio.Task | None = None
+    role: str = "human"
+    pair: LiveTrial | None = field(default=None, repr=False, compare=False)
+    left: bool = False
+
+    @property
+    def owns_worker(self) -> bool:
+        return self.role == "human"
 
     def hello(self, resumed: bool) -> dict:
         p, s = self.protocol, self.spec
-        return {
+        partner = {} if self.pair is None else {"partner": "human"}  # a pair's drive: the other car is a person
+        return {**partner,
             "type": "hello", "trial_index": s.index, "practice": s.practice,
             "trials_total": p.schedule.practice_trials + p.schedule.trials, "resumed": resumed,
             "road": {"length_m": s.road_length_m, "lanes": p.road.lanes, "lane_width_m": p.road.lane_width_m},
@@ -95,6 +120,16 @@ class LiveTrial:
         """What the spectators' copy of the last frame adds to the participant's (its estimate)."""
         return None if self.last_estimate is None else {"estimate": self.last_estimate}
 
+    def mirror_frame(self, data: dict) -> dict:
+        """The second participant's copy of a pair's frame (they drive the "robot" car): the cars swapped,
+        the other car's indicator toward its goal lane (as the robot's blinks), the distance from their car."""
+        own, other = data.get("robot"), data.get("human")
+        goal = self.spec.robot_goal  # the other (first participant's) car's goal, from this side
+        signal = None if other is None or other["lane"] == goal else ("left" if goal > (other["lane"] or 0)
+                                                                          else "right")
+        distance = 0.0 if own is None else max(self.spec.road_length_m - own["y"], 0.0)
+        return {**data, "human": own, "robot": other, "robot_signal": signal, "distance_to_end_m": round(distance, 2)}
+
     def spectator_catch_up(self) -> list[dict]:
         """What a spectator who starts watching gets first: the hello, the last frame as the
         spectators got it (with its estimate) and, in a pause, the pause."""
@@ -104,6 +139,20 @@ class LiveTrial:
         if self.state == "paused":
             out.append({"type": "paused", "reason": "connection lost", "grace_s": self.protocol.trial.grace_period_s})
         return out
+
+
+class _PartnerSide:
+    """The second participant's handle on a pair's worker (issue 29): their keys drive the "robot" car
+    (Keys with partner=True); everything else goes to the worker as it is."""
+
+    def __init__(self, worker: WorkerHandle):
+        self.worker = worker
+
+    def send(self, msg) -> None:
+        self.worker.send(replace(msg, partner=True) if isinstance(msg, m.Keys) else msg)
+
+    def __getattr__(self, name: str):
+        return getattr(self.worker, name)
 
 
 class TickTiming:
@@ -150,12 +199,21 @@ class SessionManager:
         self._locks: dict[int, asyncio.Lock] = {}
         self.timing = TickTiming()
         self.remote_spectators: dict[str, set[asyncio.Queue]] = {}  # public id -> queues of local sockets
+        self.lobby = Lobby()  # human partners (issue 29): who waits for a partner on this node
+        self._lobby_lock = asyncio.Lock()  # taken after a participant's lock, never before
 
     def _lock(self, participant_id: int) -> asyncio.Lock:
         return self._locks.setdefault(participant_id, asyncio.Lock())
 
     # --- database helpers (run in a thread: SQLAlchemy here is synchronous) ---------------------
     def _begin(self, token: str) -> tuple[int, str, int, TrialSpec, Protocol]:
+        """(participant id, public id, trial id, spec, protocol) of the participant's current trial."""
+        return self._begin_drive(token)[:5]
+
+    def _begin_drive(self, token: str) -> tuple[int, str, int, TrialSpec, Protocol, int, bool]:
+        """`_begin`, with the study id and whether to enter the lobby (a human-partner trial not yet paired
+        nor fallen back)."""
+        lost_pair = None
         with self.db.session() as s:
             p = queries.participant_by_token(s, token)
             if p is None:
@@ -167,19 +225,29 @@ class SessionManager:
                                      planner_budget_s=live_budget_s(protocol), node_id=self.node_id)
             if trial.outcome is None and trial.node_id != self.node_id:
                 trial = self._take_over(s, p, trial, protocol)
-            if trial is not None and trial.outcome is None:
+            if trial is not None and trial.outcome is None and (trial.partner_participant_id is not None
+                                                                or trial.drive_trial_id is not None):
+                # a pair's drive that no live pair of this node holds (a restart): it cannot go on
+                drive_id = trial.drive_trial_id if trial.drive_trial_id is not None else trial.id
+                flow.end_trial(s, drive_id, None, outcome="aborted", reason="the pair's drive was lost")
+                lost_pair = p.step  # committed when the block ends, then refused
+            elif trial is not None and trial.outcome is None:
                 queries.log_event(s, p, "connect", trial=trial)
                 if self.shared:
                     s.execute(delete(LiveSession).where(LiveSession.participant_id == p.id))
                     s.add(LiveSession(participant_id=p.id, node_id=self.node_id, trial_id=trial.id,
                                       public_id=p.public_id, state="countdown", connected=True, spectators=0,
                                       lateness_samples=0, started_at=utcnow(), updated_at=utcnow()))
-                return p.id, p.public_id, trial.id, flow.current_spec(p), protocol
+                spec = flow.current_spec(p)
+                lobby = spec.partner == "human" and trial.partner == "human"  # not yet paired nor fallen back
+                return p.id, p.public_id, trial.id, spec, protocol, p.study_id, lobby
             # ended but the step did not move (a database from before end_trial): repair it, and
             # commit the repair (or a dead node's trial stored aborted) before refusing the socket
-            if trial is not None:
+            elif trial is not None:
                 flow.trial_over(s, p, trial.index, trial.outcome)
             step = p.step
+        if lost_pair is not None:
+            raise flow.FlowError(409, "wrong_step", "the drive with your partner was lost: go on", lost_pair)
         raise flow.FlowError(409, "wrong_step", f"not driving now: step is {step}", step)
 
     def _take_over(self, s, p: Participant, trial: Trial, protocol: Protocol) -> Trial | None:
@@ -212,10 +280,17 @@ class SessionManager:
         with self.db.session() as s:
             p = s.get(Participant, lt.participant_id)
             trial = s.get(Trial, lt.trial_id)
+            if trial is None:  # a pair's second participant withdrew and their data were deleted meanwhile
+                return None if p is None else p.step
             if trial.outcome is None:  # the worker died before it could store the end
-                flow.end_trial(s, lt.trial_id, None, outcome="aborted", reason="the session worker stopped")
+                drive_id = trial.drive_trial_id if trial.drive_trial_id is not None else lt.trial_id
+                flow.end_trial(s, drive_id, None, outcome="aborted", reason="the session worker stopped")
+                s.refresh(trial)
             else:
-                flow.trial_over(s, p, trial.index, trial.outcome)  # a no-op unless the step lags
+                flow.trial_over(s, p, trial.index, trial.outcome, left=trial.left_tick is not None)  # a no-op
+                # unless the step lags
+            if lt.left or trial.left_tick is not None:  # left a pair's drive: no questions on it
+                flow.left_drive(s, p, trial)
             if self.shared:
                 s.execute(delete(LiveSession).where(LiveSession.participant_id == lt.participant_id,
                                                     LiveSession.trial_id == lt.trial_id))
@@ -242,10 +317,14 @@ class SessionManager:
 
     # --- the socket's side ------------------------------------------------------------------------
     async def attach(self, token: str, participant_id: int, ws: WebSocket) -> LiveTrial:
-        """Start the participant's current trial on a worker, or resume the paused one."""
+        """Start the participant's current trial on a worker, or resume the paused one; at a human-partner
+        trial, enter the lobby (or pair with the participant waiting there)."""
         async with self._lock(participant_id):
             lt = self.live.get(participant_id)
             if lt is not None:
+                if lt.left:  # the pair's drive goes on without them; their next trial once it ends
+                    raise flow.FlowError(409, LIVE_ELSEWHERE, "your partner's drive goes on without you: try again "
+                                         "in a moment")
                 old = lt.ws
                 lt.ws = ws
                 if old is not None and old is not ws:
@@ -257,24 +336,159 @@ class SessionManager:
                 if lt.last_frame is not None:  # the spectators' copy keeps its estimate, as in _pump
                     await self._send(lt, {"type": "frame", **lt.last_frame}, spectators_only=lt.spectators_only())
                 if lt.state == "paused":
-                    await self._send(lt, {"type": "paused", "reason": "connection lost",
-                                          "grace_s": lt.protocol.trial.grace_period_s})
-                    lt.worker.send(m.Resume())
-                    lt.state = "countdown"
+                    partner_away = lt.pair is not None and lt.pair.ws is None and not lt.pair.left
+                    await self._send(lt, {"type": "paused", "reason": "partner connection lost" if partner_away
+                                          else "connection lost", "grace_s": self._grace_s(lt)})
+                    if not partner_away:
+                        lt.worker.send(m.Resume())
+                        lt.state = "countdown"
+                        if lt.pair is not None and not lt.pair.left:
+                            lt.pair.state = "countdown"
                     await asyncio.to_thread(self._event, participant_id, "resume", "", lt.trial_id)
                 return lt
-            pid, public_id, trial_id, spec, protocol = await asyncio.to_thread(self._begin, token)
+            async with self._lobby_lock:
+                waiting = self.lobby.waiting.get(participant_id)
+                if waiting is not None:  # a second socket while waiting: it takes over, the wait goes on
+                    old, waiting.ws = waiting.ws, ws
+                    if old is not None and old is not ws:
+                        await _close(old, CLOSE_REPLACED, "replaced by a newer connection")
+                    await self._send(waiting, self.lobby.status(waiting))
+                    return waiting
+            begun = await asyncio.to_thread(self._begin_drive, token)
+            pid, public_id, trial_id, spec, protocol, study_id, lobby = begun
+            if lobby:
+                lt = LiveTrial(pid, public_id, trial_id, spec, protocol, None, ws=ws, state="lobby",
+                               study_id=study_id, lobby_since=time.monotonic())
+                return await self._enter_lobby(lt)
             worker = await self.pool.acquire()
             lt = LiveTrial(pid, public_id, trial_id, spec, protocol, worker, ws=ws, phase_slot=self._phase_slot())
-            self.live[pid] = lt
-            loop = asyncio.get_running_loop()
-            worker.on_message = lambda msg: loop.call_soon(lt.queue.put_nowait, msg)
-            lt.pump_task = asyncio.create_task(self._pump(lt), name=f"pump-{pid}")
+            self._start(lt)
             await self._send(lt, lt.hello(resumed=False))
-            phase_s = lt.phase_slot * protocol.dynamics.dt_s / PHASE_SLOTS
-            worker.send(m.RunTrial(trial_id, protocol_json(protocol), spec, protocol.planner.mode, self.world,
-                                   phase_s=phase_s))
+            self._run(lt)
             return lt
+
+    def _start(self, lt: LiveTrial) -> None:
+        """Register a live trial that has its worker and pump the worker's messages to it."""
+        self.live[lt.participant_id] = lt
+        loop = asyncio.get_running_loop()
+        lt.worker.on_message = lambda msg: loop.call_soon(lt.queue.put_nowait, msg)
+        lt.pump_task = asyncio.create_task(self._pump(lt), name=f"pump-{lt.participant_id}")
+
+    def _run(self, lt: LiveTrial, pair: bool = False) -> None:
+        protocol = lt.protocol
+        phase_s = lt.phase_slot * protocol.dynamics.dt_s / PHASE_SLOTS
+        lt.worker.send(m.RunTrial(lt.trial_id, protocol_json(protocol), lt.spec, protocol.planner.mode, self.world,
+                                  phase_s=phase_s, pair=pair))
+
+    def _grace_s(self, lt: LiveTrial) -> float:
+        """How long a dropped socket is waited for: the trial's grace period, in a pair's drive the pairing's."""
+        if lt.pair is None:
+            return lt.protocol.trial.grace_period_s
+        return lt.protocol.pairing_settings.partner_grace_s
+
+    # --- the lobby (issue 29) -------------------------------------------------------------------
+    async def _enter_lobby(self, lt: LiveTrial) -> LiveTrial:
+        """Wait for a partner, or pair `lt` with the participant of its study who waits longest (under
+        `lt`'s lock). The pair's drive starts under the lobby's lock, so the one who waited cannot leave
+        the lobby half paired."""
+        async with self._lobby_lock:
+            host = self.lobby.partner_for(lt)
+            if host is None:
+                self.lobby.add(lt)
+                lt.lobby_task = asyncio.create_task(self._wait_in_lobby(lt), name=f"lobby-{lt.participant_id}")
+                await self._send(lt, self.lobby.status(lt))
+                return lt
+            worker = await self.pool.acquire()  # PoolFull: the arrival is refused (busy), the host waits on
+            self.lobby.remove(host.participant_id)
+            if host.lobby_task is not None:
+                host.lobby_task.cancel()
+                host.lobby_task = None
+            now = time.monotonic()
+            waits = (now - host.lobby_since, now - lt.lobby_since)
+            try:
+                await asyncio.to_thread(self._pair_rows, host.trial_id, lt.trial_id, *waits)
+            except Exception:
+                self.pool.release(worker)
+                self.lobby.add(host)
+                host.lobby_task = asyncio.create_task(self._wait_in_lobby(host), name=f"lobby-{host.participant_id}")
+                raise
+            self.lobby.paired += 1
+            self.lobby.waits.extend(waits)
+            hs = host.spec
+            lt.spec = replace(hs, index=lt.spec.index, practice=lt.spec.practice, view=lt.spec.view,
+                              human_lane=hs.robot_lane, robot_lane=hs.human_lane,
+                              human_speed_mps=hs.robot_speed_mps, robot_speed_mps=hs.human_speed_mps)
+            slot = self._phase_slot()
+            for one, role, handle in ((host, "human", worker), (lt, "robot", _PartnerSide(worker))):
+                one.worker, one.role, one.state, one.phase_slot = handle, role, "countdown", slot
+            host.pair, lt.pair = lt, host
+            self.live[lt.participant_id] = lt
+            self._start(host)
+            await self._send(host, host.hello(resumed=False))
+            await self._send(lt, lt.hello(resumed=False))
+            self._run(host, pair=True)
+        for one in (host, lt):
+            await asyncio.to_thread(self._event, one.participant_id, "paired",
+                                    f"partner {one.pair.participant_public_id}", one.trial_id)
+        return lt
+
+    def _pair_rows(self, host_trial_id: int, guest_trial_id: int, host_wait_s: float, guest_wait_s: float) -> None:
+        with self.db.session() as s:
+            queries.pair_trials(s, host_trial_id, guest_trial_id, host_wait_s=host_wait_s, guest_wait_s=guest_wait_s)
+
+    def _fall_back_row(self, trial_id: int, wait_s: float) -> None:
+        with self.db.session() as s:
+            queries.fall_back(s, trial_id, wait_s)
+
+    async def _wait_in_lobby(self, lt: LiveTrial) -> None:
+        """Tell the waiting page how long it has waited, every LOBBY_EVERY_S; at the timeout, fall back."""
+        timeout = lt.protocol.pairing_settings.timeout_s
+        try:
+            while True:
+                left = lt.lobby_since + timeout - time.monotonic()
+                if left <= 0:
+                    break
+                await asyncio.sleep(min(LOBBY_EVERY_S, left))
+                if time.monotonic() < lt.lobby_since + timeout:
+                    await self._send(lt, self.lobby.status(lt))
+            await self._fall_back(lt)
+        except asyncio.CancelledError:
+            return
+        except Exception:
+            log.exception("the lobby could not start the fallback of trial %s", lt.trial_id)
+            if lt.ws is not None:
+                await _send(lt.ws, lt.send_lock, {"type": "error", "code": "internal",
+                                                  "message": "the drive could not start; the page tries again"})
+                await _close(lt.ws, CLOSE_INTERNAL, "internal error")
+
+    async def _fall_back(self, lt: LiveTrial) -> None:
+        """No partner within the timeout: the trial is driven with the robot, as any robot trial."""
+        async with self._lock(lt.participant_id):
+            async with self._lobby_lock:
+                if self.lobby.waiting.get(lt.participant_id) is not lt:
+                    return  # paired, or gone, meanwhile
+                self.lobby.remove(lt.participant_id)
+            lt.lobby_task = None
+            wait = time.monotonic() - lt.lobby_since
+            await asyncio.to_thread(self._fall_back_row, lt.trial_id, wait)
+            self.lobby.fallbacks += 1
+            self.lobby.waits.append(wait)
+            await asyncio.to_thread(self._event, lt.participant_id, "fallback",
+                                    f"no partner within {lt.protocol.pairing_settings.timeout_s:g} s", lt.trial_id)
+            await self._send(lt, {"type": "partner", "kind": "robot", "reason": "timeout"})
+            try:
+                worker = await self.pool.acquire()
+            except Exception:  # busy: the page comes back and drives the fallen-back trial with the robot
+                lt.state = "ended"
+                if lt.ws is not None:
+                    await _send(lt.ws, lt.send_lock, {"type": "error", "code": "busy", "message":
+                                                      "the server is busy: the page tries again in a moment"})
+                    await _close(lt.ws, 1013, "busy")
+                return
+            lt.worker, lt.state, lt.phase_slot = worker, "countdown", self._phase_slot()
+            self._start(lt)
+            await self._send(lt, lt.hello(resumed=False))
+            self._run(lt)
 
     async def keys(self, lt: LiveTrial, keys: m.Keys, events=(), time_origin_ms: float | None = None) -> None:
         """Pass the participant's keys to the trial's worker, while the trial runs: once it has ended
@@ -282,9 +496,9 @@ class SessionManager:
         that sent them before it read the trial's end) are dropped. The key events that came with them
         (the raw input log) are kept with the tick relayed last and the server's clock, and stored
         when the drive ends or its socket drops."""
-        if lt.state == "ended":
+        if lt.state in ("ended", "lobby"):
             return
-        lt.worker.send(keys)
+        lt.worker.send(keys)  # the second participant of a pair: their handle marks them (_PartnerSide)
         if events:
             now = time.time()
             frame = lt.last_frame or {}
@@ -320,10 +534,22 @@ class SessionManager:
             if lt.ws is not ws:
                 return  # a newer connection took over
             lt.ws = None
-            if lt.state == "ended":
+            async with self._lobby_lock:
+                if self.lobby.waiting.get(lt.participant_id) is lt:  # left the lobby: the trial waits for them
+                    self.lobby.remove(lt.participant_id)
+                    self.lobby.left += 1
+                    if lt.lobby_task is not None:
+                        lt.lobby_task.cancel()
+                    lt.state = "ended"
+                    return
+            if lt.state in ("ended", "lobby") or lt.worker is None or lt.left:
                 return
             lt.worker.send(m.Pause())
             lt.state = "paused"
+            if lt.pair is not None and not lt.pair.left:
+                lt.pair.state = "paused"
+                await self._send(lt.pair, {"type": "paused", "reason": "partner connection lost",
+                                           "grace_s": self._grace_s(lt)})
             lt.grace_task = asyncio.create_task(self._grace(lt))
         await asyncio.to_thread(self._event, lt.participant_id, "disconnect", "", lt.trial_id)
         try:
@@ -341,10 +567,34 @@ class SessionManager:
         async with self._lock(participant_id):
             lt = self.live.get(participant_id)
             if lt is None:
+                async with self._lobby_lock:  # waiting for a partner: out of the lobby, the socket closed
+                    waiting = self.lobby.remove(participant_id)
+                if waiting is not None:
+                    if waiting.lobby_task is not None:
+                        waiting.lobby_task.cancel()
+                    waiting.state = "ended"
+                    if waiting.ws is not None:
+                        await _send(waiting.ws, waiting.send_lock, {"type": "error", "code": "withdrawn",
+                                                                    "message": "you have left the study"})
+                        await _close(waiting.ws, CLOSE_WITHDRAWN, "withdrawn")
                 return False
+            if lt.left:
+                return True
             lt.stop_close = (CLOSE_WITHDRAWN, "withdrawn")
             if lt.grace_task is not None:
                 lt.grace_task.cancel()
+            if (lt.pair is not None and lt.role == "robot" and not lt.pair.left
+                    and lt.protocol.pairing_settings.on_partner_lost == "robot"):
+                # the second participant withdrew: the robot drives their car, the first drives on
+                await self._partner_lost(lt, reason)
+                ws, lt.ws = lt.ws, None
+                if ws is not None:
+                    await _send(ws, lt.send_lock, {"type": "error", "code": "withdrawn",
+                                                   "message": "the drive was stopped: you have left the study"})
+                    await _close(ws, *lt.stop_close)
+                return True
+            if lt.pair is not None and not lt.pair.left:
+                await self._send(lt.pair, {"type": "partner_left", "then": "abort"})
             lt.worker.send(m.Abort(reason))
         try:  # not under the lock: the trial's end takes it
             await asyncio.wait_for(lt.ended.wait(), STOP_WAIT_S)
@@ -354,14 +604,68 @@ class SessionManager:
         return True
 
     async def _grace(self, lt: LiveTrial) -> None:
-        await asyncio.sleep(lt.protocol.trial.grace_period_s)
+        await asyncio.sleep(self._grace_s(lt))
         if lt.state != "ended" and lt.ws is None:
+            if lt.pair is not None:
+                async with self._lock(lt.participant_id):
+                    if lt.ws is None and lt.state != "ended" and not lt.left:
+                        await self._partner_lost(lt, "not back within the grace period")
+                return
             lt.worker.send(m.Abort("not back within the grace period"))
+
+    async def _partner_lost(self, lt: LiveTrial, reason: str) -> None:
+        """`lt`'s participant left a pair's drive (gone past the grace period, or withdrew): by the
+        protocol's on_partner_lost, the robot planner takes their car over and the other drives on (the
+        drive resumes if the other is connected), or the drive is stored aborted. Both left: aborted."""
+        partner = lt.pair
+        if lt.protocol.pairing_settings.on_partner_lost == "abort" or partner.left:
+            if not partner.left:
+                await self._send(partner, {"type": "partner_left", "then": "abort"})
+            lt.worker.send(m.Abort(f"a participant of the pair left: {reason}"))
+            return
+        lt.left = True
+        lt.worker.send(m.TakeOver(lt.role))
+        await asyncio.to_thread(self._event, lt.participant_id, "left_drive", reason, lt.trial_id)
+        await self._send(partner, {"type": "partner_left", "then": "robot"})
+        if partner.ws is not None and lt.state == "paused":
+            lt.worker.send(m.Resume())
+            lt.state = partner.state = "countdown"
+
+    def _took_over(self, lt: LiveTrial, car: str, tick: int) -> None:
+        """Store the tick from which the robot drove `car` of the pair's drive (`lt`: its first participant)."""
+        gone, stayed = (lt, lt.pair) if car == "human" else (lt.pair, lt)
+        with self.db.session() as s:
+            for one, column in ((gone, "left_tick"), (stayed, "partner_left_tick")):
+                row = s.get(Trial, one.trial_id)
+                if row is not None:  # None: a withdrawn participant's data deleted meanwhile
+                    setattr(row, column, int(tick))
 
     # --- the worker's side --------------------------------------------------------------------
     async def _pump(self, lt: LiveTrial) -> None:
         while True:
             msg = await lt.queue.get()
+            if isinstance(msg, m.TookOver):
+                try:
+                    await asyncio.to_thread(self._took_over, lt, msg.car, msg.tick)
+                except Exception:
+                    log.exception("could not store the takeover of trial %s", lt.trial_id)
+                continue
+            if isinstance(msg, m.Frame) and lt.pair is not None:  # a pair's drive: the second's copy first
+                guest = lt.pair
+                guest.last_frame = guest.mirror_frame(msg.data)
+                if msg.data["tick"] > 0 and guest.state == "countdown":
+                    guest.state = "running"
+                if not guest.left:
+                    await self._send(guest, {"type": "frame", **guest.last_frame})
+            elif isinstance(msg, m.Countdown) and lt.pair is not None and not lt.pair.left:
+                await self._send(lt.pair, {"type": "countdown", "seconds": msg.seconds})
+            elif isinstance(msg, m.TrialEnded | m.Failed) and lt.pair is not None:
+                guest = lt.pair
+                failure = msg.message if isinstance(msg, m.Failed) else None
+                outcome = msg.outcome if isinstance(msg, m.TrialEnded) else "aborted"
+                await self._finish(lt, outcome, failure)
+                await self._finish(guest, outcome, failure)
+                return
             if isinstance(msg, m.Frame):
                 lt.last_frame, lt.last_estimate = msg.data, msg.estimate
                 lt.lateness_ms.append(msg.lateness_ms)
@@ -392,10 +696,15 @@ class SessionManager:
             next_step = None
         async with self._lock(lt.participant_id):
             self.live.pop(lt.participant_id, None)
-            self.pool.release(lt.worker)
+            if lt.owns_worker:
+                self.pool.release(lt.worker)
             ws, lt.ws = lt.ws, None
         if ws is not None:
-            if lt.stop_close is not None:
+            if lt.pair is not None and failure is None and lt.stop_close is None:
+                # a pair's drive: its end, aborted too (the partner left), as trial_end with the next step
+                await _send(ws, lt.send_lock, {"type": "trial_end", "outcome": outcome, "next_step": next_step})
+                await _close(ws, 1000, "trial over")
+            elif lt.stop_close is not None:
                 await _send(ws, lt.send_lock, {"type": "error", "code": "withdrawn",
                                                "message": "the drive was stopped: you have left the study"})
                 await _close(ws, *lt.stop_close)
@@ -472,6 +781,9 @@ class SessionManager:
                 self.remote_spectators.pop(public_id, None)
 
     async def close(self) -> None:
+        for lt in list(self.lobby.waiting.values()):
+            if lt.lobby_task is not None:
+                lt.lobby_task.cancel()
         for lt in list(self.live.values()):
             if lt.pump_task is not None:
                 lt.pump_task.cancel()

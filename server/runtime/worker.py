@@ -306,13 +306,17 @@ class SessionWorker:
         self._world: World | None = None
         self._world_key: tuple[str, str] | None = None
         self.keys = KeyLatch()
+        self.partner_keys = KeyLatch()  # a pair's drive: the "robot" car's participant (issue 29)
+        self._takeover: set[str] = set()  # a pair's drive: the cars the robot planner is asked to take over
         self.paused = False
         self._stop_after = False
 
     # --- commands -------------------------------------------------------------------------------
     def _handle(self, msg) -> None:
         if isinstance(msg, m.Keys):
-            self.keys.update(msg.as_dict())
+            (self.partner_keys if msg.partner else self.keys).update(msg.as_dict())
+        elif isinstance(msg, m.TakeOver):
+            self._takeover.add(msg.car)
         elif isinstance(msg, m.Pause):
             self.paused = True
         elif isinstance(msg, m.Resume):
@@ -337,12 +341,12 @@ class SessionWorker:
             self._handle(self.conn.recv())
 
     # --- one trial ------------------------------------------------------------------------------
-    def _world_for(self, protocol, kind: str) -> World:
+    def _world_for(self, protocol, kind: str, model: TaskModel | None = None) -> World:
         key = (protocol_hash(protocol), kind)
         if self._world is None or self._world_key != key:
             if self._world is not None:
                 self._world.close()
-            self._world = make_world(kind, TaskModel.from_protocol(protocol), protocol)
+            self._world = make_world(kind, model or TaskModel.from_protocol(protocol), protocol)
             self._world_key = key
         return self._world
 
@@ -358,22 +362,26 @@ class SessionWorker:
             self._wait(1.0)
             left -= 1
         self.keys.forget_taps()  # a key tapped during the countdown does not count; one held does
+        self.partner_keys.forget_taps()
 
     def _wait_resumed(self) -> None:
         self.keys.release_all()
+        self.partner_keys.release_all()
         while self.paused:
             self._handle(self.conn.recv())
 
     def run_trial(self, cmd: m.RunTrial) -> None:
+        if cmd.pair:  # two participants, one car each (issue 29): its own loop, so a robot trial runs as ever
+            return self._run_pair(cmd)
         from server.planning import make_robot
 
         protocol = protocol_from_json(cmd.protocol_json)
-        model = TaskModel.from_protocol(protocol)
+        model = TaskModel.from_protocol(protocol)  # the trial's one task model: world, record, robot
         spec = cmd.spec
-        world = self._world_for(protocol, cmd.world)
+        world = self._world_for(protocol, cmd.world, model)
         trial = Trial(protocol, spec, world, model)
         robot = make_robot(protocol, spec.alpha, budget_s=live_budget_s(protocol),
-                           adaptive=spec.condition.adaptive)
+                           adaptive=spec.condition.adaptive, model=model)
         robot.reset(spec.seed)  # = trials.tiebreak_seed (server/runtime/sessions.py records it)
         self.keys.release_all()
         self.paused = False
@@ -426,6 +434,92 @@ class SessionWorker:
             self._store_end(cmd.trial_id, None, outcome="aborted", reason=reason)
             self.conn.send(m.TrialEnded(cmd.trial_id, "aborted", None, _stats(lateness, planner_ms)))
         except _Stopped:  # the server shuts down: what was handed over is stored; recovery ends the trial
+            self.writer.drain(5.0)
+            raise
+
+    def _run_pair(self, cmd: m.RunTrial) -> None:
+        """A pair's drive (issue 29): the same world, dynamics, key latch, 5 Hz grid and records as a
+        robot trial, but the "robot" car is driven by the second participant's keys (`partner_keys`,
+        stored per tick as ticks.partner_keys) instead of the planner. A TakeOver hands a car whose
+        participant left to the robot planner (the trial's alpha, the trial's seed) from the next tick
+        on, answered by TookOver with that tick."""
+        from server.planning import make_robot
+
+        protocol = protocol_from_json(cmd.protocol_json)
+        model = TaskModel.from_protocol(protocol)
+        spec = cmd.spec
+        world = self._world_for(protocol, cmd.world, model)
+        trial = Trial(protocol, spec, world, model)
+        robots: dict[str, object] = {}  # car -> the robot planner driving it since its participant left
+        self.keys.release_all()
+        self.partner_keys.release_all()
+        self._takeover = set()
+        self.paused = False
+        first = trial.start()
+        first.partner_keys = ""
+        self.writer.add(cmd.trial_id, first)
+        self.conn.send(m.Frame(cmd.trial_id, frame_data(model, first, spec.robot_goal, spec.road_length_m), 0.0))
+        lateness: list[float] = []
+        planner_ms: list[float] = []
+        store = StoreProgress(self.writer, model.dt)
+        try:
+            self._countdown(cmd.trial_id, protocol.trial.countdown_s)
+            dt = model.dt
+            start = aligned(time.monotonic(), dt, cmd.phase_s)
+            k = 0
+            while not trial.done:
+                k += 1
+                self._wait(start + k * dt - time.monotonic())
+                if self.paused:
+                    self.writer.flush_soon()
+                    self._wait_resumed()
+                    self._countdown(cmd.trial_id, protocol.trial.countdown_s)
+                    start, k = aligned(time.monotonic(), dt, cmd.phase_s) - dt, 1
+                late_ms = (time.monotonic() - (start + k * dt)) * 1000.0
+                lateness.append(late_ms)
+                taken = []
+                for car in sorted(self._takeover - set(robots)):
+                    robot = make_robot(protocol, spec.alpha, budget_s=live_budget_s(protocol),
+                                       adaptive=spec.condition.adaptive, model=model)
+                    robot.reset(spec.seed)
+                    robots[car] = robot
+                    taken.append(car)
+                actions, info, keys, partner_keys = {}, None, "", None
+                for car in (HUMAN, ROBOT):
+                    if not trial.on_road(car):
+                        actions[car] = None
+                    elif car in robots:
+                        decision = robots[car].act(trial.observation(car))
+                        actions[car] = decision.action
+                        if car == ROBOT or info is None:
+                            info = decision.info
+                        if decision.info and "elapsed_ms" in decision.info:
+                            planner_ms.append(float(decision.info["elapsed_ms"]))
+                    elif car == HUMAN:
+                        actions[car], keys = self.keys.sample()
+                    else:
+                        actions[car], partner_keys = self.partner_keys.sample()
+                if ROBOT not in robots and partner_keys is None:
+                    partner_keys = ""  # the partner's car has left the road: nothing held for it
+                tick = trial.step(actions[HUMAN], actions[ROBOT], keys=keys, planner=info)
+                tick.partner_keys = None if ROBOT in robots else partner_keys
+                self.writer.add(cmd.trial_id, tick)
+                for car in taken:
+                    self.conn.send(m.TookOver(cmd.trial_id, car, tick.tick))
+                stalled = store.check(time.monotonic())
+                self.conn.send(m.Frame(cmd.trial_id, frame_data(model, tick, spec.robot_goal, spec.road_length_m),
+                                       late_ms, estimate_data(protocol, info), store_backlog=store.backlog))
+                if stalled is not None:
+                    raise _StorageStalled(stalled)
+            result = trial.result()
+            self._store_end(cmd.trial_id, result)
+            self.conn.send(m.TrialEnded(cmd.trial_id, result.outcome, result.as_dict(),
+                                        _stats(lateness, planner_ms)))
+        except (_Aborted, _StorageStalled) as exc:
+            reason = str(exc)
+            self._store_end(cmd.trial_id, None, outcome="aborted", reason=reason)
+            self.conn.send(m.TrialEnded(cmd.trial_id, "aborted", None, _stats(lateness, planner_ms)))
+        except _Stopped:
             self.writer.drain(5.0)
             raise
 

@@ -51,6 +51,9 @@ class Tick:
     world_collision: bool
     keys: str = ""  # keys the participant held (runtime only), e.g. "up+left"
     planner: dict | None = None  # value, exact, elapsed_ms, nodes of the robot's planner call
+    # a pair's drive (issue 29): the keys the second participant held for the "robot" car (runtime only);
+    # None while the robot planner drove it
+    partner_keys: str | None = None
 
     def as_dict(self) -> dict:
         d = asdict(self)

@@ -55,7 +55,10 @@ const OUTCOME_TEXT = {
   timeout: N_("The time for this drive ran out."),
 };
 // the server's reasons for a pause (docs/protocol.md, `paused`), said in the participant's language
-const PAUSE_REASONS = { "connection lost": N_("connection lost") };
+const PAUSE_REASONS = {
+  "connection lost": N_("connection lost"),
+  "partner connection lost": N_("the other participant's connection was lost"),
+};
 
 function wsUrl(token) {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
@@ -554,6 +557,19 @@ class DriveSession {
       case "trial_end":
         this._finish(msg.outcome, msg.next_step);
         break;
+      case "lobby": // human partners (issue 29): waiting for another participant
+        this._onLobby(msg);
+        break;
+      case "partner": // nobody came within the lobby's timeout: this drive is with the computer's car
+        this._hideMessage();
+        this._flashBanner(t("No other participant came: you drive with the computer-driven car."), "ok",
+          RESTORED_BANNER_MS + 2000);
+        break;
+      case "partner_left":
+        this._showBanner(msg.then === "robot"
+          ? t("The other participant has left. The computer drives their car now; please drive on.")
+          : t("The other participant has left. This drive ends here."), "warn");
+        break;
       case "pong":
         this.meter.pong(msg.id, msg.server_time);
         break;
@@ -565,6 +581,18 @@ class DriveSession {
       default:
         break;
     }
+  }
+
+  /** The lobby's wait (docs/protocol.md, `lobby`): how long, how many wait, the timeout. */
+  _onLobby(msg) {
+    this.lobbyWaiting = msg;
+    this._showMessage(
+      t("Waiting for another participant to drive the other car…"),
+      "quiet",
+      t("Waiting for {seconds} s ({count} waiting). If nobody comes within {timeout} s, you drive with the computer-driven car.",
+        { seconds: formatNumber(Math.round(msg.waiting_s)), count: formatNumber(msg.waiting),
+          timeout: formatNumber(Math.round(msg.timeout_s)) }),
+    );
   }
 
   _onHello(hello) {
@@ -596,6 +624,9 @@ class DriveSession {
       this.restoredShown = true;
     } else if (wasLost) {
       this._hideBanner();
+    }
+    if (hello.partner === "human" && !hello.resumed) {
+      this._flashBanner(t("Another participant drives the other car in this drive."), "ok", RESTORED_BANNER_MS + 2000);
     }
     this.callbacks.onHello?.(hello);
     clearInterval(this.pingTimer);
