@@ -30,7 +30,7 @@ TICK_BOOLS = ("collision", "planner_exact", "safety_override")
 
 TRIAL_FLOATS = ("road_length_m", "alpha", "human_merge_time_s", "robot_merge_time_s", "human_reward",
                 "robot_reward", "q1_value", "q2_value", "duration_s", "human_start_speed_mps",
-                "robot_start_speed_mps", "client_fps_median", "client_lost_focus_s",
+                "robot_start_speed_mps", "client_fps_median", "client_lost_focus_s", "lobby_wait_s",
                 # the criticality measures (server/sim/criticality.py); exports made before them: all NaN
                 *CRITICALITY_COLUMNS)
 TICK_FLOATS = ("t_s", "human_y_m", "human_x_m", "human_v_mps", "human_lane", "robot_y_m", "robot_x_m",
@@ -245,6 +245,11 @@ def load_export(export_dir: str | Path, *, study_id: str | None = None) -> Expor
     bad_views = set(trials["view"]) - set(VIEWS)
     if bad_views:
         raise ExportError(f"{names['trials']}: column view: unknown value(s) {sorted(bad_views)}")
+    if "partner" in trials.columns:  # who drove the other car (issue 29); older exports: none, all robot
+        trials["partner"] = trials["partner"].fillna("robot").astype(str)
+        bad_partners = set(trials["partner"]) - {"robot", "human", "fallback"}
+        if bad_partners:
+            raise ExportError(f"{names['trials']}: column partner: unknown value(s) {sorted(bad_partners)}")
     bad_outcomes = set(trials["outcome"].dropna()) - {"completed", "collision", "timeout", "aborted"}
     if bad_outcomes:
         raise ExportError(f"{names['trials']}: column outcome: unknown value(s) {sorted(bad_outcomes)}")

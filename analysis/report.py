@@ -14,7 +14,7 @@ import html
 import json
 import re
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -46,7 +46,9 @@ from analysis.measures import (
     robot_condition,
     trial_ticks,
 )
+from analysis.partners import human_partner_stats, robot_partner_trials
 from analysis.results import PAPER_COMPARISON, adaptive_key, alpha_key, compute_stats, ttest_key
+from analysis.stats import NOT_COMPUTED
 from server.provenance import provenance
 from study_protocol.preregistration import preregistration_sha256
 from study_protocol.schema import Protocol, Question
@@ -81,6 +83,8 @@ class ReportContent:
     # participants took the study in more than one language (the protocol's [languages])
     by_language: dict[str, pd.DataFrame] = field(default_factory=dict)
     language_counts: dict[str, tuple[int, int]] = field(default_factory=dict)  # language -> (trials, participants)
+    # human-human drives beside each alpha (analysis/partners.py); None without human-partner trials
+    human_partners: dict | None = None
 
 
 @dataclass
@@ -175,7 +179,10 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
                  trajectories: list[tuple[str, int]] | None = None, level: float = SIGNIFICANCE_LEVEL,
                  protocol_source: str = "") -> ReportContent:
     # every table holds the adaptive conditions as levels after the fixed alphas; compute_stats runs the
-    # tests over alpha on the fixed-alpha trials only and compares each adaptive level against them
+    # tests over alpha on the fixed-alpha trials only and compares each adaptive level against them.
+    # Human-human drives (issue 29) have their own section; everything else is over the robot's trials.
+    human_partners = human_partner_stats(protocol, study.trials, study.ticks)
+    study = robot_study(study)
     trials = study.trials
     chosen = default_trajectories(study, protocol) if trajectories is None else list(trajectories)
     content = ReportContent(
@@ -202,7 +209,17 @@ def build_report(study: AnalysedStudy, protocol: Protocol, *, compare: tuple[flo
     content.stats["meta"]["flow"] = content.flow.astype(object).where(content.flow.notna(), None).to_dict("records")
     _reaction(study, protocol, content)
     _mark_planned(protocol, content.stats)
+    if human_partners is not None:  # a new key: a robot-only export's stats.json is as before
+        content.human_partners = human_partners
+        content.stats["human_partners"] = human_partners
     return content
+
+
+def robot_study(study: AnalysedStudy) -> AnalysedStudy:
+    """The study's trials the robot drove the other car in (robot and fallback: analysis/partners.py); the
+    study itself when it has no human-human drive."""
+    trials = robot_partner_trials(study.trials)
+    return study if trials is study.trials else replace(study, trials=trials.reset_index(drop=True))
 
 
 def _reaction(study: AnalysedStudy, protocol: Protocol, content: ReportContent) -> None:
@@ -452,6 +469,7 @@ def write_report(study: AnalysedStudy, protocol: Protocol, out_dir: str | Path, 
     (out / "tables").mkdir(parents=True, exist_ok=True)
     content = build_report(study, protocol, compare=compare, trajectories=trajectories, level=level,
                            protocol_source=protocol_source)
+    study = robot_study(study)  # the figures and the page's other sections: the robot's trials
     for stale in [*(out / "figures").glob("*.png"), *(out / "figures").glob("*.svg")]:
         stale.unlink()  # figures of an earlier report into the same directory would mislead
     figs = _make_figures(study, protocol, content, out / "figures")
@@ -837,6 +855,34 @@ def _by_road(protocol: Protocol, content: ReportContent, figs: dict[str, list[fg
     return out
 
 
+def _human_partners(protocol: Protocol, block: dict) -> dict:
+    """The "Human partners" section: one row per alpha level and the human partner, and the test."""
+    qs = [col for col, _ in questions(protocol)]
+    header = ["partner", "trials", "drives", "fallback", "own merge time [s] (merged)", "failed", "collision",
+              *[f"{col.upper()} mean" for col in qs]]
+    rows = []
+    for r in block["levels"]:
+        who = "human" if r["level"] == "human" else f"robot α = {tx.num(r['level'])}"
+        rows.append([who, _count(r["n_trials"]), _count(r["n_drives"]), _count(r["n_fallback"]),
+                     f"{_mse(r['merge_time_mean_s'], r['merge_time_se_s'])} ({_count(r['merge_n'])})",
+                     tx.pct(r["failure_rate"]) if r["n_trials"] else tx.MISSING,
+                     tx.pct(r["collision_rate"]) if r["n_trials"] else tx.MISSING,
+                     *[_mse(r[f"{col}_mean"], r[f"{col}_se"]) for col in qs]])
+    t = block["merge_welch_human_vs_fair"]
+    if t.get("status") == NOT_COMPUTED:
+        test = f"not computed: {t['reason']}"
+    else:
+        test = (f"Welch's t({tx.num(t['df'])}) = {tx.num(t['t'])}, p = {_stat(t['p'], 3)}: human partner "
+                f"{tx.num(t['mean1'])} s (per-drive means of {t['n_drives1']} drives) vs robot α = "
+                f"{tx.num(block['fair_alpha'])} {tx.num(t['mean2'])} s ({t['n_trials2']} trials)")
+    return {"table": Table(header, rows, left=1, cls="human-partners"), "test": test,
+            "fair_alpha": "–" if block["fair_alpha"] is None else tx.num(block["fair_alpha"]),
+            "adaptive_left_out": block["n_adaptive_trials_left_out"], "estimate_note": block["estimate_note"],
+            "estimates": Table(["drive", "participant", "car in the drive's ticks", "E[α_H] at the end", "updates"],
+                               [[e["drive_trial_id"], e["participant_id"], e["car"], tx.num(e["estimate_mean"]),
+                                 _count(e["updates"])] for e in block["estimates"]], left=3, cls="pair-estimates")}
+
+
 def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent,
                 figs: dict[str, list[fg.SavedFigure]], *, gettext: Callable[[str], str] | None = None,
                 ngettext: Callable[[str, str, int], str] | None = None) -> str:
@@ -880,6 +926,7 @@ def render_html(study: AnalysedStudy, protocol: Protocol, content: ReportContent
         "by_view": _by_view_blocks(protocol, content) if content.by_view else None,
         "by_language": _by_language_blocks(content) if content.by_language else None,
         "cross_check": _cross_check(content.cross_check), "alpha_key": alpha_key(a),
+        "human_partners": _human_partners(protocol, content.human_partners) if content.human_partners else None,
     }
     env = _environment()
     template = env.get_template("report.html.j2")

@@ -117,6 +117,9 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "the protocol's [languages], e.g. en, de, ja; chosen at join: the protocol's fixed language, the "
            "link's ?lang=, the browser's Accept-Language, else the protocol's default); empty: never opened a "
            "page (or joined before languages were recorded)"),
+        _c("partner", "string", "", "the participant's partner kind in a design with partners between participants "
+           "([pairing] design between: robot or human, balanced over participants in join order); empty in other "
+           "designs (trials.csv's partner says who drove the other car in each trial)"),
     ),
     "trials": (
         _c("trial_id", "integer", "", "the trial's id; key of ticks.csv rows via participant_id + trial_index too"),
@@ -155,6 +158,24 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "gamepad_mapping (standard or empty), kind (triggers or pedal-axes), steer_axis, steer_invert, faster and "
            "slower ({source: button or axis, index, rest}), engage, release and dead_zone of the steering (|axis|), "
            "pedal_engage, pedal_release, pedal_dead_zone (0..1 pressed); empty: no gamepad connected"),
+        _c("partner", "string", "", "who drove the other car: robot (the robot's planner, the paper's condition), "
+           "human (another participant: a pair's drive, each participant's row seen from their own side, their own "
+           "car as the human car) or fallback (a human-partner trial driven with the robot because no partner came "
+           "within the protocol's [pairing] timeout_s); trials stored before partners existed: robot"),
+        _c("partner_public_id", "string", "", "a pair's drive: the other participant's public id (participants.csv's "
+           "participant_id); empty: no human partner, or the partner's data are not in the export (withdrawn or "
+           "deleted)"),
+        _c("drive_trial_id", "integer", "", "a pair's drive: the trial_id of the first participant's row, which holds "
+           "the drive's ticks (ticks.csv, with the second participant's keys in partner_keys); the same on both "
+           "participants' rows, so it names the drive (the second's row has n_ticks 0: the drive's ticks are "
+           "stored once); empty: not a pair's drive"),
+        _c("partner_left_tick", "integer", "", "a pair's drive: the tick from which the robot drove the partner's car "
+           "(the partner disconnected past [pairing] partner_grace_s or withdrew; on_partner_lost robot) or at which "
+           "the drive was aborted (abort); empty: the partner stayed, or no human partner"),
+        _c("left_tick", "integer", "", "a pair's drive: the tick at which this row's own participant left the drive "
+           "(their car then driven on by the robot); empty: they stayed, or no human partner"),
+        _c("lobby_wait_s", "float", "s", "a human-partner trial: time in the lobby before pairing (human) or before "
+           "the fallback to the robot (fallback); empty: a robot trial"),
         _c("outcome", "string", "", "completed (both cars left the road), collision, timeout (time cap reached) "
            "or aborted (the participant left or the server stopped); empty: never ended"),
         _c("collision", "boolean", "", "the cars' footprints overlapped (the trial then ended; a failure for both "
@@ -276,6 +297,10 @@ TABLES: dict[str, tuple[Col, ...]] = {
            "(accelerate, decelerate, stay, right, left); empty at tick 0 and once the car left"),
         _c("robot_action", "string", "", "action applied to the robot car in the step that led here"),
         _c("keys", "string", "", "keys the participant held in that step, joined by + (e.g. up+left); empty: none"),
+        _c("partner_keys", "string", "", "a pair's drive: keys the second participant (trials.csv's row whose "
+           "drive_trial_id is this trial, driving the robot car) held in that step, joined by +; empty: none held, "
+           "or the robot drove that car (every trial without a human partner, and a pair's drive after "
+           "partner_left_tick)"),
         _c("human_reward", "float", "", "the human agent's reward earned by this step"),
         _c("robot_reward", "float", "", "the robot agent's reward earned by this step"),
         _c("collision", "boolean", "", "the cars' footprints overlap at this tick (the task model's test)"),

@@ -53,6 +53,7 @@ from datetime import datetime
 from pathlib import Path
 
 from sqlalchemy import Connection, Engine, func, select
+from sqlalchemy.orm import aliased
 
 from server.db.codebook import (  # noqa: F401  (the export's descriptions, importable from here as before)
     PSYCH_DS_VERSION,
@@ -238,15 +239,29 @@ def _participant_rows(conn: Connection, where) -> Iterable[dict]:
             "completed": r.completed_at is not None or r.step == "done", "completed_at": r.completed_at,
             "completion_code": r.completion_code, "created_at": r.created_at, "last_seen_at": r.last_seen_at,
             "trials_ended": r.ended or 0, "responses": r.answered or 0, "view": r.view, "language": r.language,
+            "partner": r.partner,
         }
+
+
+def _drive_id(r) -> int | None:
+    """A pair's drive's id: the trial holding its ticks (the first participant's row: its own id; the second's
+    row points there by drive_trial_id); None for a trial without a human partner."""
+    if r.partner != "human":
+        return None
+    return r.drive_trial_id if r.drive_trial_id is not None else r.id
 
 
 def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[dict]:
     n_ticks = select(Tick.trial_id.label("tid"), func.count().label("n")).group_by(Tick.trial_id).subquery()
     T, P, R, C = Trial, Participant, Response, ClientMeasurement
+    # the partner of a pair's drive, by public id, only when their data are exported too (never the internal id)
+    PP = aliased(Participant)
     q = (select(T, P.study_id, P.public_id, P.simulated, R.q1, R.q2, R.response_time_s, n_ticks.c.n.label("n_ticks"),
-                C.fps_median.label("client_fps"), C.blur_s.label("client_blur"), C.hidden_s.label("client_hidden"))
+                C.fps_median.label("client_fps"), C.blur_s.label("client_blur"), C.hidden_s.label("client_hidden"),
+                PP.public_id.label("partner_public_id"))
          .join(P, P.id == T.participant_id).outerjoin(R, R.trial_id == T.id)
+         .outerjoin(PP, (PP.id == T.partner_participant_id) & PP.withdrawn_at.is_(None)
+                    & PP.data_deleted_at.is_(None))
          .outerjoin(n_ticks, n_ticks.c.tid == T.id).outerjoin(C, C.trial_id == T.id)
          .where(where).order_by(P.study_id, P.id, T.index))
     for r in _mappings(conn.execute(q)):
@@ -259,6 +274,9 @@ def _trial_rows(conn: Connection, where, labels: dict[int, dict]) -> Iterable[di
             "human_start_speed_mps": r.human_speed_mps, "robot_start_speed_mps": r.robot_speed_mps,
             "planner_mode": r.planner_mode, "safety": r.safety, "world": r.world, "node_id": r.node_id, "view": r.view,
             "input_device": r.input_device, "input_mapping": r.input_mapping,
+            "partner": r.partner or "robot", "partner_public_id": r.partner_public_id,
+            "drive_trial_id": _drive_id(r), "partner_left_tick": r.partner_left_tick, "left_tick": r.left_tick,
+            "lobby_wait_s": r.lobby_wait_s,
             "tiebreak_seed": r.tiebreak_seed, "planner_budget_s": r.planner_budget_s, "outcome": r.outcome,
             "collision": r.collision, "collision_cause": r.collision_cause,
             "human_success": r.human_success, "robot_success": r.robot_success,
@@ -319,7 +337,8 @@ def _tick_rows(conn: Connection, where) -> Iterable[dict]:
             "t_s": r.t, "human_y_m": r.human_y, "human_x_m": r.human_x, "human_v_mps": r.human_v,
             "human_lane": r.human_lane, "robot_y_m": r.robot_y, "robot_x_m": r.robot_x, "robot_v_mps": r.robot_v,
             "robot_lane": r.robot_lane, "human_action": r.human_action, "robot_action": r.robot_action,
-            "keys": r.keys, "human_reward": r.human_reward, "robot_reward": r.robot_reward,
+            "keys": r.keys, "partner_keys": r.partner_keys, "human_reward": r.human_reward,
+            "robot_reward": r.robot_reward,
             "collision": r.collision, "world_collision": r.world_collision, "planner_value": r.planner_value,
             "planner_elapsed_ms": r.planner_elapsed_ms, "planner_exact": r.planner_exact,
             "planner_nodes": r.planner_nodes, "safety_override": r.safety_override,

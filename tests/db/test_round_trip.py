@@ -178,6 +178,7 @@ def test_a_participant_exported_is_what_was_written(db, protocol, written, tmp_p
                 "robot_y_m": t.robot and t.robot.y, "robot_x_m": t.robot and t.robot.x,
                 "robot_v_mps": t.robot and t.robot.v, "robot_lane": t.robot_lane,
                 "human_action": t.human_action, "robot_action": t.robot_action, "keys": t.keys or None,
+                "partner_keys": None,  # the robot drove its car (issue 29: a pair's drive has the partner's keys)
                 "human_reward": t.human_reward, "robot_reward": t.robot_reward, "collision": t.collision,
                 "world_collision": t.world_collision, "planner_value": planner.get("value"),
                 "planner_elapsed_ms": planner.get("elapsed_ms"), "planner_exact": planner.get("exact"),
