@@ -254,7 +254,9 @@ class Trial(Base):
     # the other participant's id (participants.id; no foreign key: trials join participants by participant_id
     # alone, and a partner's deleted data leave their tombstone row)
     partner_participant_id: Mapped[int | None] = mapped_column(Integer)
-    drive_trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id", ondelete="SET NULL"))
+    # no foreign key (as partner_participant_id): SQLite cannot add one to a table with data without
+    # rebuilding it (migration 0017); deleting the first participant's data sets it NULL (db/rights.py)
+    drive_trial_id: Mapped[int | None] = mapped_column(Integer)
     # The tick from which the robot planner drove the partner's car (the partner disconnected past the
     # grace period or withdrew; [pairing] on_partner_lost = "robot"), or at which the drive was aborted.
     partner_left_tick: Mapped[int | None] = mapped_column(Integer)

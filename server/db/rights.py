@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from server.db import queries
@@ -101,6 +101,9 @@ def delete_data(s: Session, p: Participant, *, kind: str, actor: str, reason: st
         s.execute(delete(Tick).where(Tick.trial_id.in_(trial_ids)))
         s.execute(delete(Response).where(Response.trial_id.in_(trial_ids)))
     s.execute(delete(Event).where(Event.participant_id == p.id))
+    if trial_ids:  # a partner's row of a pair's drive these trials held: it keeps its own record, no ticks
+        s.execute(update(Trial).where(Trial.drive_trial_id.in_(trial_ids), Trial.participant_id != p.id)
+                  .values(drive_trial_id=None))
     s.execute(delete(Trial).where(Trial.participant_id == p.id))
     s.expire(p, ["trials"])
     p.label = p.external_id = p.gender = p.age = p.driving_licence = None
