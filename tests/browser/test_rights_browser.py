@@ -8,7 +8,7 @@ against a real server with a real worker, in one drive of the server:
   withdrawn, also after a reload;
 - a participant withdrawing while their driving socket is open gets close 4411;
 - once the quota of completed participants is reached the join link shows "This study is full";
-- a touch-only device is told before the consent that the study needs a keyboard;
+- a touch-only device is told before the consent that the study needs a keyboard or a gamepad;
 - the experimenter sees the quota, deletes a participant's data with a reason from the dashboard
   (the audit lists both deletions, the participant's page says their data were removed) and starts
   a pilot run, which is the participant's pages, stored flagged pilot.
@@ -153,7 +153,7 @@ def test_withdrawal_deletion_quota_measurements_and_pilot_in_the_browser(browser
         touch = phone.new_page()
         touch.goto(f"{server.base}/p/{reader_token}")
         touch.wait_for_selector("#consent-agree")
-        assert "needs a keyboard" in touch.inner_text("#keyboard-notice")
+        assert "needs a keyboard or a gamepad" in touch.inner_text("#keyboard-notice")
         assert page.evaluate("matchMedia('(any-pointer: fine)').matches")
         phone.close()
 

@@ -15,7 +15,7 @@ const MAX_CLOCK_PINGS = 30; // the server takes at most this many round trips: t
 const FRAME_BIN_MAX_MS = 1000; // the histogram's last bin: 1000 ms and over
 export const PING_EVERY_MS = 2000;
 
-/** A touch screen without a mouse or other fine pointer: the study needs a keyboard. */
+/** A touch screen without a mouse or other fine pointer: the study needs a keyboard (or a gamepad). */
 export function touchOnly() {
   const touch = (navigator.maxTouchPoints ?? 0) > 0 || matchMedia("(pointer: coarse)").matches;
   return touch && !matchMedia("(any-pointer: fine)").matches;

@@ -57,13 +57,14 @@ function errorText(err) {
 
 export function consentView(state, ctx) {
   const [text, heading] = serverText(state.text_html, "Consent");
-  // told before consenting: the drives are steered with the arrow keys
+  // told before consenting: the drives are steered with the arrow keys or a gamepad (a touch screen alone cannot)
   const keyboardNotice = ctx.touchOnly
     ? h(
         "p",
         { class: "notice notice-warn", id: "keyboard-notice", role: "note" },
-        t("This study needs a keyboard: you drive with the arrow keys. This device seems to have only a touch "
-          + "screen. Please open the link on a computer with a keyboard."),
+        t("This study needs a keyboard or a gamepad: you drive with the arrow keys or a steering wheel. This device "
+          + "seems to have only a touch screen. Please open the link on a computer with a keyboard, or connect a "
+          + "gamepad."),
       )
     : null;
   const error = h("p", { class: "form-error", id: "consent-error", role: "alert" });
