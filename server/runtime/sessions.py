@@ -39,6 +39,7 @@ from server.db.inputlog import MAX_KEY_EVENTS_PER_TRIAL
 from server.db.models import KeyEvent, LiveSession, Node, Participant, Trial, heartbeat_fresh, utcnow
 from server.runtime import flow
 from server.runtime import messages as m
+from server.runtime.keys import keys_label
 from server.runtime.lobby import LOBBY_EVERY_S, Lobby
 from server.runtime.pool import WorkerHandle, WorkerPool
 from server.runtime.worker import live_budget_s
@@ -97,6 +98,7 @@ class LiveTrial:
     role: str = "human"
     pair: LiveTrial | None = field(default=None, repr=False, compare=False)
     left: bool = False
+    held_keys: str = ""  # the keys this participant's page holds now ("up+left"), for a pair's spectators
 
     @property
     def owns_worker(self) -> bool:
@@ -117,8 +119,13 @@ class LiveTrial:
         }
 
     def spectators_only(self) -> dict | None:
-        """What the spectators' copy of the last frame adds to the participant's (its estimate)."""
-        return None if self.last_estimate is None else {"estimate": self.last_estimate}
+        """What the spectators' copy of the last frame adds to the participant's: its estimate; in a pair's
+        drive, each car's held keys from this side ("human": this participant's car; None: the robot drives)."""
+        extra = {} if self.last_estimate is None else {"estimate": self.last_estimate}
+        if self.pair is not None:
+            extra["keys"] = {"human": None if self.left else self.held_keys,
+                             "robot": None if self.pair.left else self.pair.held_keys}
+        return extra or None
 
     def mirror_frame(self, data: dict) -> dict:
         """The second participant's copy of a pair's frame (they drive the "robot" car): the cars swapped,
@@ -498,6 +505,7 @@ class SessionManager:
         when the drive ends or its socket drops."""
         if lt.state in ("ended", "lobby"):
             return
+        lt.held_keys = keys_label(keys.as_dict())
         lt.worker.send(keys)  # the second participant of a pair: their handle marks them (_PartnerSide)
         if events:
             now = time.time()
@@ -656,7 +664,8 @@ class SessionManager:
                 if msg.data["tick"] > 0 and guest.state == "countdown":
                     guest.state = "running"
                 if not guest.left:
-                    await self._send(guest, {"type": "frame", **guest.last_frame})
+                    await self._send(guest, {"type": "frame", **guest.last_frame},
+                                     spectators_only=guest.spectators_only())
             elif isinstance(msg, m.Countdown) and lt.pair is not None and not lt.pair.left:
                 await self._send(lt.pair, {"type": "countdown", "seconds": msg.seconds})
             elif isinstance(msg, m.TrialEnded | m.Failed) and lt.pair is not None:

@@ -1,13 +1,16 @@
 """The study's dashboard: participants and their progress, trials per condition, exclusions, and the
-server nodes' load (an overloaded node said so: server/runtime/nodes.py, node_loads)."""
+server nodes' load (an overloaded node said so: server/runtime/nodes.py, node_loads), and the lobby of
+human partners (issue 29) for a protocol that has them."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, Query, Request
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from server.api.admin.schemas import (
     BalanceOut,
@@ -16,6 +19,9 @@ from server.api.admin.schemas import (
     CriticalityOut,
     DashboardOut,
     ExclusionRow,
+    LobbyOut,
+    LobbyPairRow,
+    LobbyWaitingRow,
     NodeLoadOut,
     ParticipantRow,
     QuotaOut,
@@ -70,6 +76,8 @@ def client_flags(s, study, protocol) -> list[ClientFlagRow]:
 
 
 def _status(step: str, opened: bool, live_state: str | None) -> str:
+    if live_state == "lobby":
+        return "waiting for a partner"
     if live_state is not None:
         return "connection lost (paused)" if live_state == "paused" else "driving"
     if step == "consent" and not opened:
@@ -120,6 +128,7 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
               ) -> DashboardOut:
     """Participants (status, progress, last activity), trials per condition (non-practice) and exclusions."""
     live = {lt.participant_id: lt.state for lt in request.app.state.sessions.live.values()}
+    waiting = set(request.app.state.sessions.lobby.waiting)  # human partners: who waits in the lobby
     with request.app.state.db.session() as s:
         study = get_study(s, study_id)
         protocol = queries.get_protocol(study)
@@ -129,7 +138,9 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
                 public_id=pp.public_id, label=pp.label, external_id=pp.external_id, simulated=pp.simulated,
                 pilot=people[pp.participant_id].pilot, withdrawn=people[pp.participant_id].withdrawn_at is not None,
                 data_deleted=people[pp.participant_id].data_deleted_at is not None,
-                status=_status(pp.step, pp.last_seen_at is not None, live.get(pp.participant_id)), step=pp.step,
+                status=_status(pp.step, pp.last_seen_at is not None,
+                               "lobby" if pp.participant_id in waiting else live.get(pp.participant_id)),
+                step=pp.step,
                 trial_index=pp.current_trial_index, trials_total=pp.trials_total, trials_ended=pp.trials_ended,
                 responses=pp.responses, live=pp.participant_id in live,
                 completion_code=people[pp.participant_id].completion_code,
@@ -177,7 +188,59 @@ def dashboard(study_id: DbId, admin: CurrentAdmin, request: Request,
                             exclusions=exclusions,
                             screened_out=sum(p.step == flow.SCREENED_OUT for p in people.values()),
                             quota=QuotaOut(completed=completed, max_completed=quota, full=full),
-                            client_flags=client_flags(s, study, protocol), nodes=_node_loads(request))
+                            client_flags=client_flags(s, study, protocol), nodes=_node_loads(request),
+                            lobby=lobby_out(s, study, protocol, request, only_active=True))
+
+
+def lobby_out(s, study, protocol, request: Request, only_active: bool = False) -> LobbyOut | None:
+    """The study's lobby of human partners (issue 29): who waits on this node now (and for how long), the
+    pairs driving now, and from the stored rows the pairs formed, fallbacks, partners who left and the waits.
+    `only_active`: None for a study without human partners and without any lobby activity (the dashboard)."""
+    sessions = request.app.state.sessions
+    now = time.monotonic()
+    mine = [lt for lt in sessions.lobby.waiting.values() if lt.study_id == study.id]
+    pairs_now = [lt for lt in sessions.live.values()
+                 if lt.pair is not None and lt.role == "human" and lt.study_id == study.id and lt.state != "ended"]
+    of_study = (select(Trial).join(Participant, Participant.id == Trial.participant_id)
+                .where(Participant.study_id == study.id).subquery())
+    pairs, fallbacks, left = s.execute(select(
+        func.count().filter(of_study.c.partner == "human", of_study.c.drive_trial_id.is_(None),
+                            of_study.c.partner_participant_id.is_not(None)),
+        func.count().filter(of_study.c.partner == "fallback"),
+        func.count().filter(of_study.c.left_tick.is_not(None)))).one()
+    waits = [w for (w,) in s.execute(select(of_study.c.lobby_wait_s).where(of_study.c.lobby_wait_s.is_not(None)))]
+    if only_active and not protocol.human_partners and not (mine or pairs_now or pairs or fallbacks or waits):
+        return None
+    labels = {pid: label for pid, label in s.execute(select(Participant.id, Participant.label).where(
+        Participant.id.in_([lt.participant_id for lt in mine])))} if mine else {}
+    settings = protocol.pairing_settings if protocol.human_partners else None
+    out = LobbyOut(
+        study_id=study.id, human_partners=protocol.human_partners,
+        on_partner_lost=None if settings is None else settings.on_partner_lost,
+        timeout_s=None if settings is None else settings.timeout_s,
+        waiting=sorted((LobbyWaitingRow(
+            public_id=lt.participant_public_id, label=labels.get(lt.participant_id), trial_id=lt.trial_id,
+            trial_index=lt.spec.index, waiting_s=round(max(now - lt.lobby_since, 0.0), 1),
+            timeout_s=lt.protocol.pairing_settings.timeout_s, connected=lt.ws is not None) for lt in mine),
+            key=lambda r: -r.waiting_s),
+        pairs_now=[LobbyPairRow(human_public_id=lt.participant_public_id, robot_public_id=lt.pair.participant_public_id,
+                                trial_id=lt.trial_id, state=lt.state, tick=(lt.last_frame or {}).get("tick"),
+                                human_left=lt.left, robot_left=lt.pair.left) for lt in pairs_now],
+        pairs=pairs or 0, fallbacks=fallbacks or 0, partners_left=left or 0, node=sessions.lobby.summary())
+    if waits:
+        arr = np.asarray(waits, dtype=float)
+        out.wait_p50_s, out.wait_p95_s = float(np.percentile(arr, 50)), float(np.percentile(arr, 95))
+        out.wait_max_s = float(arr.max())
+    return out
+
+
+@router.get("/studies/{study_id}/lobby", response_model=LobbyOut, responses=ERRORS)
+def lobby(study_id: DbId, admin: CurrentAdmin, request: Request) -> LobbyOut:
+    """The study's lobby of human partners (issue 29): who waits now on this node and for how long, the
+    pairs driving now, the pairs formed, fallbacks to the robot, partners who left, and the lobby waits."""
+    with request.app.state.db.session() as s:
+        study = get_study(s, study_id)
+        return lobby_out(s, study, queries.get_protocol(study), request)
 
 
 def _node_loads(request: Request) -> list[NodeLoadOut]:

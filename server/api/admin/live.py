@@ -63,6 +63,14 @@ def _other_nodes_rows(request: Request) -> list[LiveRow]:
     return rows
 
 
+def _partner(lt: LiveTrial) -> dict:
+    """A drive's partner (issue 29): a pair's drive (the other participant, and which car this one
+    drives), else the robot. (Who waits in the lobby has no drive yet: the lobby route lists them.)"""
+    if lt.pair is None:
+        return {}
+    return {"partner": "human", "partner_public_id": lt.pair.participant_public_id, "car": lt.role}
+
+
 def _round(value: float | None) -> float | None:
     return None if value is None else round(value, 2)
 
@@ -90,7 +98,7 @@ def live_sessions(admin: CurrentAdmin, request: Request) -> list[LiveRow]:
             adaptive_rule=lt.spec.adaptive, state=lt.state,
             tick=frame.get("tick"), t_s=frame.get("t"), running_for_s=round(now - lt.started_at, 1),
             connected=lt.ws is not None, spectators=len(lt.spectators) + len(lt.remote_watchers),
-            lateness=_lateness(lt), node_id=request.app.state.node_id))
+            lateness=_lateness(lt), node_id=request.app.state.node_id, **_partner(lt)))
     if request.app.state.sessions.shared:
         rows.extend(_other_nodes_rows(request))
     return rows

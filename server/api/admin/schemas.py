@@ -214,6 +214,47 @@ class DashboardOut(BaseModel):
     client_flags: list[ClientFlagRow] = Field(description="trials whose page drew slowly or lost focus")
     nodes: list[NodeLoadOut] = Field(default_factory=list, description="the server nodes' load now: this node, "
                                      "then every other live node with drives; `overloaded` with the reasons")
+    lobby: LobbyOut | None = Field(None, description="the lobby of human partners (issue 29): only for a "
+                                   "protocol with human partners, or a study with lobby activity")
+
+
+class LobbyWaitingRow(BaseModel):
+    public_id: str
+    label: str | None
+    trial_id: int
+    trial_index: int
+    waiting_s: float = Field(description="how long they have waited in this node's lobby [s]")
+    timeout_s: float = Field(description="[pairing] timeout_s: then they drive with the robot")
+    connected: bool
+
+
+class LobbyPairRow(BaseModel):
+    """A pair's drive running now: `human` drives the "human" car (waited first; their row holds the ticks)."""
+
+    human_public_id: str
+    robot_public_id: str
+    trial_id: int = Field(description="the first participant's trial (the drive's record)")
+    state: str
+    tick: int | None
+    human_left: bool
+    robot_left: bool
+
+
+class LobbyOut(BaseModel):
+    study_id: int
+    human_partners: bool = Field(description="the protocol has human partners ([conditions] partners)")
+    on_partner_lost: str | None = None  # [pairing] on_partner_lost; None without human partners
+    timeout_s: float | None = None  # [pairing] timeout_s
+    waiting: list[LobbyWaitingRow] = Field(description="this node's lobby now, longest waiting first")
+    pairs_now: list[LobbyPairRow] = Field(description="this node's pairs' drives running now")
+    pairs: int = Field(description="pairs formed in the study (stored: the first participants' rows)")
+    fallbacks: int = Field(description="trials of the study driven with the robot after the lobby's timeout")
+    partners_left: int = Field(description="participants who left a pair's drive (their car then robot-driven "
+                               "or the drive aborted): rows with left_tick")
+    wait_p50_s: float | None = None  # the study's stored lobby waits (paired or fallen back) [s]
+    wait_p95_s: float | None = None
+    wait_max_s: float | None = None
+    node: dict = Field(description="this node's lobby figures, as GET /api/ops/lobby (all studies)")
 
 
 class NodeLoadOut(BaseModel):
@@ -298,6 +339,11 @@ class LiveRow(BaseModel):
     spectators: int
     lateness: LatenessOut
     node_id: str | None = None  # the server node that runs the drive
+    # human partners (issue 29): "human" (a pair's drive), else "robot"; the other
+    # participant's public id, and which car this participant drives ("human": the first; "robot": the second)
+    partner: str = "robot"
+    partner_public_id: str | None = None
+    car: str = "human"
 
 
 # --- trials -----------------------------------------------------------------------------------------
@@ -348,6 +394,14 @@ class TrialRow(BaseModel):
     response_time_s: float | None
     started_at: datetime
     ended_at: datetime | None
+    # human partners (issue 29): robot, human or fallback; the other participant (public id); a second
+    # participant's row points at the drive's record (drive_trial_id); the ticks the robot took a car over
+    partner: str = "robot"
+    partner_public_id: str | None = None
+    drive_trial_id: int | None = None
+    partner_left_tick: int | None = None
+    left_tick: int | None = None
+    lobby_wait_s: float | None = None
 
 
 class TrialsOut(BaseModel):
@@ -369,11 +423,29 @@ class ReplayConfig(BaseModel):
     view: str = "top-down"  # the view the trial was driven in; the replay can show either
 
 
+class DriveCar(BaseModel):
+    public_id: str | None
+    label: str | None = None
+    trial_id: int | None = None  # their row of the drive
+    left_tick: int | None = None  # from this tick the robot planner drove this car
+
+
+class DriveOut(BaseModel):
+    """A pair's drive (issue 29): whose car is whose in the stored ticks (`human`: the first participant,
+    keys in ticks["keys"]; `robot`: the second, keys in ticks["partner_keys"])."""
+
+    trial_id: int = Field(description="the row that holds the ticks (the first participant's)")
+    human: DriveCar
+    robot: DriveCar
+
+
 class TrialDetailOut(BaseModel):
     trial: TrialRow
     config: ReplayConfig
     events: list[dict]
     ticks: dict[str, list] = Field(description="one array per column of the stored ticks, in tick order")
+    drive: DriveOut | None = Field(None, description="a pair's drive: the cars' participants (the ticks and "
+                                   "config are the drive's record, the first participant's side)")
 
 
-DashboardOut.model_rebuild()  # its quota and client_flags shapes are defined below it
+DashboardOut.model_rebuild()  # its quota, client_flags and lobby shapes are defined below it

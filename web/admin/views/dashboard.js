@@ -189,6 +189,42 @@ function nodeLoads(nodes) {
   );
 }
 
+/** The lobby of human partners (issue 29): who waits now and for how long, the pairs driving now, and the
+ * study's pairs, fallbacks, partners who left and lobby waits. */
+function lobbyPanel(lobby) {
+  const s = (x) => (x == null ? "–" : `${num(x, 1)} s`);
+  return h("div", { id: "lobby" },
+    h("div", { class: "cards" },
+      card(lobby.waiting.length, "waiting now (this node)", "card-lobby-waiting"),
+      card(lobby.pairs, "pairs formed", "card-lobby-pairs"),
+      card(lobby.fallbacks, "fallbacks to the robot", "card-lobby-fallbacks"),
+      card(lobby.partners_left, "partners who left a drive", "card-lobby-left"),
+      card(`${s(lobby.wait_p50_s)} / ${s(lobby.wait_p95_s)} / ${s(lobby.wait_max_s)}`, "lobby wait p50 / p95 / max",
+        "card-lobby-waits")),
+    lobby.human_partners
+      ? h("p", { class: "muted small" }, `Timeout ${num(lobby.timeout_s, 0)} s, then the robot drives; `
+        + `a partner who leaves: ${lobby.on_partner_lost === "abort" ? "the drive is aborted" : "the robot drives their car on"}.`)
+      : h("p", { class: "muted small" }, "This protocol has no human partners (lobby activity shown from stored trials)."),
+    h("h3", {}, "Waiting for a partner"),
+    table(["Participant", "Label", th("Trial", "num"), th("Waiting", "num"), "Page"],
+      lobby.waiting.map((w) => h("tr", { dataset: { waiting: w.public_id } },
+        h("td", { class: "mono", title: w.public_id }, shortId(w.public_id)),
+        h("td", {}, w.label ?? "–"),
+        h("td", { class: "num" }, String(w.trial_index + 1)),
+        h("td", { class: "num" }, `${num(w.waiting_s, 0)} s of ${num(w.timeout_s, 0)} s`),
+        h("td", {}, w.connected ? badge("connected", "ok") : badge("disconnected", "warn")))),
+      { empty: "Nobody waits now." }),
+    h("h3", {}, "Pairs driving now"),
+    table(["First (\"human\" car)", "Second (\"robot\" car)", "State", th("Tick", "num"), "Spectate"],
+      lobby.pairs_now.map((p) => h("tr", { dataset: { pair: p.trial_id } },
+        h("td", { class: "mono", title: p.human_public_id }, shortId(p.human_public_id), p.human_left ? [" ", badge("left", "warn")] : null),
+        h("td", { class: "mono", title: p.robot_public_id }, shortId(p.robot_public_id), p.robot_left ? [" ", badge("left", "warn")] : null),
+        h("td", {}, badge(p.state, p.state === "running" ? "live" : "info")),
+        h("td", { class: "num" }, p.tick == null ? "–" : String(p.tick)),
+        h("td", {}, h("a", { href: `#/live/${p.human_public_id}`, "aria-label": `Watch the pair's drive of ${shortId(p.human_public_id)}` }, "Watch")))),
+      { empty: "No pair drives now." }));
+}
+
 function clientFlags(rows) {
   return table(
     ["Participant", "Label", "Trial", th("fps (median)", "num"), th("fps (5th pct.)", "num"), th("out of focus s", "num"),
@@ -320,6 +356,7 @@ export function render(root, [id]) {
           card(excludedPeople.size, "participants excluded", "card-excluded"),
           card(d.exclusions.filter((x) => x.kind === "trial").length, "trials aborted", "card-aborted"),
         ),
+        d.lobby ? [h("h2", {}, "Lobby (human partners)"), lobbyPanel(d.lobby)] : null,
         h("h2", {}, "Participants"),
         participants(d.participants, onDelete),
         h("h2", {}, "Trials flagged by the participant's page"),

@@ -18,6 +18,12 @@ export function latenessText(l) {
   );
 }
 
+/** Who drives the other car (issue 29): the robot, or another participant (their id). */
+function partnerText(r) {
+  if (r.partner === "human") return ["human ", h("span", { class: "mono", title: r.partner_public_id }, shortId(r.partner_public_id))];
+  return "robot";
+}
+
 function latenessCell(l) {
   return h("td", { class: "num" }, latenessText(l));
 }
@@ -32,7 +38,7 @@ export function render(root) {
       const rows = await get("/api/admin/live");
       fill(body, 
         table(
-          ["Participant", "Label", "Study", "Trial", "Condition", "State", th("t [s]", "num"), "Page", th("Lateness last / mean / max [ms]", "num"), th("Watching", "num"), ""],
+          ["Participant", "Label", "Study", "Trial", "Condition", "Partner", "State", th("t [s]", "num"), "Page", th("Lateness last / mean / max [ms]", "num"), th("Watching", "num"), ""],
           rows.map((r) =>
             h(
               "tr",
@@ -42,6 +48,7 @@ export function render(root) {
               h("td", {}, r.study_id != null ? h("a", { href: `#/studies/${r.study_id}/dashboard`, onclick: (e) => e.stopPropagation() }, `#${r.study_id}`) : "–"),
               h("td", {}, `${r.trial_index + 1} of ${r.trials_total}`, r.practice ? [" ", badge("practice")] : null),
               h("td", {}, `${r.road_length_m} m, α ${r.alpha}`),
+              h("td", { dataset: { partner: r.partner ?? "robot" } }, partnerText(r)),
               h("td", {}, badge(r.state, STATE_KIND[r.state] ?? "")),
               h("td", { class: "num" }, num(r.t_s, 1)),
               h("td", {}, r.connected ? "connected" : badge("disconnected", "warn")),

@@ -71,9 +71,41 @@ export function inputText(t) {
   return t.input_device === "gamepad" ? `gamepad · ${pad}` : `keyboard (connected, not used: ${pad})`;
 }
 
+/** A pair's drive (issue 29): "P1" drove the "human" car (waited first; keys in ticks.keys), "P2" the "robot"
+ * car (ticks.partner_keys); `self` is the car of the participant whose trial this is. */
+function pairCars(d) {
+  if (!d.drive) return null;
+  const self = d.drive.human.trial_id === d.trial.trial_id ? "human" : "robot";
+  return { self, human: d.drive.human, robot: d.drive.robot };
+}
+
+function carWho(car, name) {
+  if (!car) return "–";
+  const id = car.public_id
+    ? h("span", { class: "mono", title: car.public_id }, shortId(car.public_id))
+    : h("span", { class: "muted" }, "data deleted");
+  return [`${name} `, id, car.label ? ` (${car.label})` : "",
+    car.trial_id != null ? [" · ", h("a", { href: `#/trials/${car.trial_id}` }, `trial #${car.trial_id}`)] : null,
+    car.left_tick != null ? [" · ", badge(`left at tick ${car.left_tick}`, "warn")] : null];
+}
+
+/** The partner row of the outcome panel: robot, fallback (no partner within the lobby's timeout) or human. */
+function partnerText(t) {
+  const wait = t.lobby_wait_s != null ? ` · lobby wait ${num(t.lobby_wait_s, 1)} s` : "";
+  if (t.partner === "human") {
+    return [badge("human", "info"), " ", t.partner_public_id ? h("span", { class: "mono", title: t.partner_public_id }, shortId(t.partner_public_id)) : "(data deleted)",
+      wait, t.partner_left_tick != null ? ` · the partner left at tick ${t.partner_left_tick} (then the robot drove their car)` : "",
+      t.left_tick != null ? ` · this participant left at tick ${t.left_tick}` : ""];
+  }
+  if (t.partner === "fallback") return [badge("fallback", "warn"), " no partner within the lobby's timeout: driven with the robot", wait];
+  return "robot";
+}
+
 export async function render(root, [trialId], ctx) {
   const d = await get(`/api/admin/trials/${trialId}`);
   const t = d.trial;
+  const pair = pairCars(d);
+  const labels = pair ? { human: "P1", robot: "P2" } : { human: "P", robot: "R" };
   ctx.setStudy(t.study_id);
   const frames = framesFromTicks(d.ticks, d.config);
   const t0 = frames.length ? frames[0].t : 0;
@@ -90,8 +122,8 @@ export async function render(root, [trialId], ctx) {
   const speed = h("select", { id: "replay-speed", "aria-label": "Speed" },
     SPEEDS.map((s) => h("option", { value: String(s), selected: s === 1 }, `${s}×`)));
   const camera = h("select", { id: "replay-camera", "aria-label": "Camera" },
-    h("option", { value: "human" }, "Follow the participant"),
-    h("option", { value: "robot" }, "Follow the robot"),
+    h("option", { value: "human" }, pair ? "Follow P1" : "Follow the participant"),
+    h("option", { value: "robot" }, pair ? "Follow P2" : "Follow the robot"),
     h("option", { value: "whole" }, "Whole road"));
   const tickInfo = h("div", { id: "replay-tick" });
   // the robot's estimate of the participant's selfishness at the shown tick (never shown to them)
@@ -119,7 +151,8 @@ export async function render(root, [trialId], ctx) {
       h("h1", { id: "replay-title" }, `Trial #${t.trial_id}`, t.practice ? [" ", badge("practice")] : null),
       h("p", { class: "muted", id: "replay-subtitle" }, "participant ",
         h("span", { class: "mono", title: t.public_id }, shortId(t.public_id)), t.label ? ` (${t.label})` : "",
-        ` · trial index ${t.index} in their schedule`),
+        ` · trial index ${t.index} in their schedule`,
+        pair ? [" · a pair's drive", t.drive_trial_id != null ? [" (the shared record: ", h("a", { href: `#/trials/${t.drive_trial_id}` }, `trial #${t.drive_trial_id}`), ")"] : ""] : ""),
       outcomeBadge(t.outcome),
       h("div", { class: "actions" },
         h("a", { class: "btn", href: `#/studies/${t.study_id}/trials?participant=${t.public_id}` }, "This participant's trials"),
@@ -131,6 +164,7 @@ export async function render(root, [trialId], ctx) {
         h("div", { class: "panel" }, h("h2", {}, "Outcome"), kv([
           ["Outcome", outcomeBadge(t.outcome)],
           ["Condition", `${t.road_length_m} m road, α ${t.alpha}`],
+          ["Partner", h("span", { id: "replay-partner" }, partnerText(t))],
           ["Success (human / robot)", `${yesNo(t.human_success)} / ${yesNo(t.robot_success)}`],
           ["Merge time [s]", `${num(t.human_merge_time_s, 2)} / ${num(t.robot_merge_time_s, 2)}`],
           ["Reward", `${num(t.human_reward, 2)} / ${num(t.robot_reward, 2)}`],
@@ -140,6 +174,12 @@ export async function render(root, [trialId], ctx) {
           ["Input", inputText(t)],
           ["Started", when(t.started_at, true)],
         ])),
+        pair
+          ? h("div", { class: "panel", id: "replay-pair" }, h("h2", {}, "The pair's cars"), kv([
+            ["Car P1 (\"human\" car)", carWho(pair.human, pair.self === "human" ? "this participant" : "the partner")],
+            ["Car P2 (\"robot\" car)", carWho(pair.robot, pair.self === "robot" ? "this participant" : "the partner")],
+          ]))
+          : null,
         h("div", { class: "panel" }, h("h2", {}, "At this tick"), tickInfo),
         h("div", { class: "panel" }, h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
           h("p", { class: "muted small" }, "posterior over αH; white: its mean, orange dashed: the robot's α")),
@@ -164,7 +204,11 @@ export async function render(root, [trialId], ctx) {
     if (!frames.length) return;
     fill(tickInfo, kv([
       ["Tick", `${k.tick[i]} (t = ${num(k.t[i], 1)} s)`],
-      ["Keys held", k.keys[i] || "none"],
+      ...(pair
+        ? [["Keys held by P1", h("span", { id: "replay-keys-p1", class: "mono" }, k.keys[i] || "none")],
+          ["Keys held by P2", h("span", { id: "replay-keys-p2", class: "mono" },
+            k.partner_keys?.[i] == null ? "robot drove" : k.partner_keys[i] || "none")]]
+        : [["Keys held", k.keys[i] || "none"]]),
       ["Actions (human / robot)", `${k.human_action[i] ?? "–"} / ${k.robot_action[i] ?? "–"}`],
       ["Speed [km/h]", `${k.human_v[i] == null ? "–" : num(k.human_v[i] * 3.6, 0)} / ${k.robot_v[i] == null ? "–" : num(k.robot_v[i] * 3.6, 0)}`],
       ["Lane", `${k.human_lane[i] ?? "–"} / ${k.robot_lane[i] ?? "–"}`],
@@ -197,12 +241,12 @@ export async function render(root, [trialId], ctx) {
       nowMs,
       camera: mode === "whole" ? "whole" : "follow",
       follow: mode === "robot" ? "robot" : "human",
-      labels: { human: "P", robot: "R" },
+      labels,
     });
     const tNow = state.pos;
     time.textContent = `${num(tNow, 1)} / ${num(tEnd, 1)} s`;
     if (f) {
-      hud.textContent = `t ${num(tNow, 1)} s · participant ${f.human ? num(f.human.v * 3.6, 0) + " km/h" : "left"} · robot ${f.robot ? num(f.robot.v * 3.6, 0) + " km/h" : "left"}`;
+      hud.textContent = `t ${num(tNow, 1)} s · ${pair ? "P1" : "participant"} ${f.human ? num(f.human.v * 3.6, 0) + " km/h" : "left"} · ${pair ? "P2" : "robot"} ${f.robot ? num(f.robot.v * 3.6, 0) + " km/h" : "left"}`;
     }
     const rounded = frames.length ? (alpha < 0.5 ? frames.indexOf(frameA) : frames.indexOf(frameB)) : -1;
     if (rounded !== shownTick && rounded >= 0) {

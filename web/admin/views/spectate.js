@@ -1,6 +1,7 @@
 // Watch a running session: the spectator socket gets the participant's own messages (hello, frame,
 // countdown, paused), drawn with the participant page's renderer. Between trials it waits and
-// reconnects when the participant's next trial starts.
+// reconnects when the participant's next trial starts. A pair's drive (human partners, issue 29): the other
+// car is another participant's; each frame then carries both cars' held keys (spectators only).
 
 import { jitter } from "/web/common/backoff.js";
 import { EstimatePlot, FrameBuffer } from "/web/common/road.js";
@@ -23,11 +24,13 @@ export function render(root, [publicId]) {
     h("option", { value: "whole" }, "Whole road"),
   );
   const info = h("div", { id: "spectator-info" });
+  // a pair's drive: whose car is whose, and the keys each participant holds now
+  const pairInfo = h("div", { id: "spectator-pair", hidden: true });
   // the robot's estimate of the participant's selfishness: sent to spectators only, with each frame
   const estimateCanvas = h("canvas", { id: "spectator-estimate", class: "estimate-plot", width: 220, height: 110,
     role: "img", "aria-label": "The robot's estimate of the participant's selfishness" });
   const estimate = new EstimatePlot(estimateCanvas);
-  const state = { ws: null, stopped: false, hello: null, timer: null, lastFrame: null, messages: 0 };
+  const state = { ws: null, stopped: false, hello: null, timer: null, lastFrame: null, messages: 0, row: null };
   const view = new SwitchableView(canvas, null);
   const viewPick = viewSelect("spectator-view", view, (msg) => say(msg));
   let buffer = new FrameBuffer(0.2);
@@ -37,7 +40,7 @@ export function render(root, [publicId]) {
       h("h1", {}, "Watching ", h("span", { class: "mono" }, shortId(publicId))),
       h("div", { class: "actions" }, h("a", { class: "btn", href: "#/live" }, "All live sessions"))),
     h("div", { class: "viewer" },
-      h("section", { class: "panel" }, h("h2", {}, "Session"), info,
+      h("section", { class: "panel" }, h("h2", {}, "Session"), info, pairInfo,
         h("div", { class: "controls" }, h("label", { class: "field" }, h("span", {}, "Camera"), camera),
           h("label", { class: "field" }, h("span", {}, "View"), viewPick)),
         h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
@@ -55,17 +58,38 @@ export function render(root, [publicId]) {
     if (state.stopped) return;
     const { frameA, frameB, alpha } = buffer.sample();
     const mode = camera.value;
+    const pair = isPair();
     const frame = view.draw(frameA, frameB, alpha, {
       camera: mode === "whole" ? "whole" : "follow",
       follow: mode === "robot" ? "robot" : "human",
-      labels: { human: "P", robot: "R" },
+      labels: pair ? { human: "P", robot: "P2" } : { human: "P", robot: "R" },
     });
     if (frame) {
       hud.textContent = `t ${num(frame.t, 1)} s · participant ${frame.human ? num(frame.human.v * 3.6, 0) + " km/h" : "left the road"}`
-        + ` · robot ${frame.robot ? num(frame.robot.v * 3.6, 0) + " km/h" : "left the road"}`
+        + ` · ${pair ? "partner" : "robot"} ${frame.robot ? num(frame.robot.v * 3.6, 0) + " km/h" : "left the road"}`
         + (frame.distance_to_end_m != null ? ` · ${num(frame.distance_to_end_m, 0)} m to the end` : "");
     }
     requestAnimationFrame(draw);
+  }
+
+  function isPair() {
+    return state.hello?.partner === "human" || state.row?.partner === "human";
+  }
+
+  /** A pair's drive: both participants (which car is whose) and the keys each holds in the last frame. */
+  function showPair() {
+    pairInfo.hidden = !isPair();
+    if (!isPair()) return;
+    const keys = state.lastFrame?.keys ?? {};
+    const held = (k) => (k == null ? "robot drives (participant left)" : k || "none");
+    const other = state.row?.partner_public_id;
+    fill(pairInfo, h("h2", {}, "Pair's drive"), kv([
+      ["Partner", badge("human", "info")],
+      ["Car P (watched)", [h("span", { class: "mono" }, shortId(publicId)), state.row ? ` · drives the "${state.row.car}" car` : ""]],
+      ["Car P2 (partner)", other ? h("a", { class: "mono", href: `#/live/${other}` }, shortId(other)) : "–"],
+      ["Keys held by P", h("span", { id: "keys-own", class: "mono" }, held(keys.human))],
+      ["Keys held by P2", h("span", { id: "keys-partner", class: "mono" }, held(keys.robot))],
+    ]));
   }
 
   function connect() {
@@ -89,6 +113,7 @@ export function render(root, [publicId]) {
       } else if (msg.type === "frame") {
         buffer.push(msg);
         state.lastFrame = msg;
+        if (msg.keys) showPair();
         if (msg.estimate) estimate.draw(msg.estimate.grid, msg.estimate.posterior, msg.estimate.mean, msg.estimate.robot_alpha);
         if (msg.tick > 0) say("");
       } else if (msg.type === "countdown") {
@@ -125,6 +150,8 @@ export function render(root, [publicId]) {
     if (state.stopped) return;
     try {
       const row = (await get("/api/admin/live")).find((r) => r.public_id === publicId);
+      state.row = row ?? null;
+      showPair();
       fill(info, 
         row
           ? kv([
@@ -133,6 +160,9 @@ export function render(root, [publicId]) {
               ["Study", row.study_id != null ? h("a", { href: `#/studies/${row.study_id}/dashboard` }, `#${row.study_id}`) : "–"],
               ["Trial", [`${row.trial_index + 1} of ${row.trials_total} `, row.practice ? badge("practice") : null]],
               ["Condition", `${row.road_length_m} m, α ${row.alpha}`],
+              ["Partner", row.partner === "human"
+                ? ["another participant ", h("a", { class: "mono", href: `#/live/${row.partner_public_id}` }, shortId(row.partner_public_id))]
+                : "the robot"],
               ["State", badge(row.state, row.state === "running" ? "live" : row.state === "paused" ? "warn" : "info")],
               ["Page", row.connected ? "connected" : badge("disconnected", "warn")],
               ["Tick lateness [ms]", [latenessText(row.lateness), h("span", { class: "muted small" }, " last / mean / max")]],

@@ -88,6 +88,8 @@ export async function render(root, [id], ctx) {
         h("td", { class: "num" }, `${t.road_length_m}`),
         h("td", { class: "num" }, t.adaptive_rule ? h("span", { title: `adaptive; α ${t.alpha} at the start` },
           adaptiveLevel(t.adaptive_rule, t.alpha).label) : `${t.alpha}`),
+        h("td", { dataset: { partner: t.partner ?? "robot" }, title: t.partner_public_id ? `with ${t.partner_public_id}` : null },
+          t.partner === "human" ? badge("human", "info") : t.partner === "fallback" ? badge("fallback", "warn") : "robot"),
         h("td", { dataset: { cause: t.collision_cause ?? "" } }, outcomeBadge(t.outcome),
           t.collision_cause ? [" ", h("span", { class: "sub", title: "who caused the collision" }, `by ${t.collision_cause}`)] : null),
         h("td", {}, `${yesNo(t.human_success)} / ${yesNo(t.robot_success)}`),
@@ -114,7 +116,7 @@ export async function render(root, [id], ctx) {
     fill(result, 
       pager,
       table(
-        [th("ID", "num"), "Participant", "Label", th("Trial", "num"), th("Road [m]", "num"), th("α", "num"), "Outcome",
+        [th("ID", "num"), "Participant", "Label", th("Trial", "num"), th("Road [m]", "num"), th("α", "num"), th("Partner", "", "who drove the other car: the robot, another participant (human), or the robot after the lobby's timeout (fallback)"), "Outcome",
           "Success human / robot", th("Merge time [s] h / r", "num"), th("Reward h / r", "num"), th("Duration [s]", "num"),
           th("Min TTC [s]", "num", "minimum time to collision (– : the cars never closed in one lane band)"),
           ...q.map((question, i) => th(`Q${i + 1}`, "", question.text)), "Started"],
