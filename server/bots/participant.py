@@ -14,6 +14,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from sqlalchemy.orm import Session
@@ -32,6 +33,9 @@ from server.sim.world import HUMAN, ROBOT, World
 from server.sim.worlds import make_world
 from study_protocol.schedule import TrialSpec
 from study_protocol.schema import Protocol
+
+if TYPE_CHECKING:
+    from server.bots.population import Population
 
 
 class VirtualStudyError(ValueError):
@@ -84,6 +88,28 @@ def sub_seed(seed: int, stream: int) -> int:
 
 
 HUMAN_STREAM, RESPONSE_STREAM, DEMOGRAPHICS_STREAM = 1, 2, 3
+# a human-partner trial (issue 29): the partner's driver drawn (PARTNER_STREAM) and seeded (PARTNER_DRIVE_STREAM)
+PARTNER_STREAM, PARTNER_DRIVE_STREAM = 4, 5
+
+
+@dataclass(frozen=True)
+class Partners:
+    """Where a simulated participant's human partner comes from (issue 29): a second simulated human
+    drawn for each human-partner trial from the run's own drivers, seeded from the trial's seed: from
+    `population` (the run's population file, its draw on the trial's partner stream), else one of
+    `humans` (the run's `--human` models, chosen on that stream; one model: that model). Nobody else
+    of the study: the partner is not a participant, has no row and answers no question."""
+
+    humans: tuple[HumanSpec, ...] = ()
+    population: Population | None = None
+
+    def draw(self, trial_seed: int) -> HumanSpec:
+        seed = sub_seed(trial_seed, PARTNER_STREAM)
+        if self.population is not None:
+            return HumanSpec(*self.population.draw(seed, 0))
+        if not self.humans:
+            raise VirtualStudyError("a human-partner trial needs the run's human models or population")
+        return self.humans[seed % len(self.humans)]
 
 
 def participant_public_id(seed: int, human: HumanSpec, world: str, number: int) -> str:
@@ -95,10 +121,14 @@ def participant_public_id(seed: int, human: HumanSpec, world: str, number: int) 
 # --- one trial, as the server's worker runs it, without real time --------------------------------
 
 def play_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world: World, human: Controller,
-               robot: Controller, snapshots: dict | None = None) -> tuple[TrialResult, list[Tick]]:
+               robot: Controller | None, snapshots: dict | None = None, partner: Controller | None = None
+               ) -> tuple[TrialResult, list[Tick]]:
     """Run one trial to its end. The human's action comes from the keys the driver model holds.
     `snapshots`, when given, receives a copy of the human driver before each of its decisions, by tick
-    (for server/runtime/headless.py, `robot_could_avoid`)."""
+    (for server/runtime/headless.py, `robot_could_avoid`). `partner`: a human-partner trial (issue 29),
+    `play_pair`."""
+    if partner is not None:
+        return play_pair(protocol, model, spec, world, human, partner)
     trial = Trial(protocol, spec, world, model)
     robot.reset(spec.seed)
     human.reset(sub_seed(spec.seed, HUMAN_STREAM))
@@ -115,6 +145,32 @@ def play_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world: Wor
             decision = robot.act(trial.observation(ROBOT))
             robot_action, info = decision.action, decision.info
         trial.step(human_action, robot_action, keys=keys, planner=info)
+    return trial.result(), trial.ticks
+
+
+def _held(driver: Controller, trial: Trial, car: str) -> tuple:
+    """The action and keys label of the keys `driver` holds for `car`, from `car`'s own point of view."""
+    held = keys_for(driver.act(trial.observation(car)).action)
+    return action_from_keys(**held), keys_label(held)
+
+
+def play_pair(protocol: Protocol, model: TaskModel, spec: TrialSpec, world: World, human: Controller,
+              partner: Controller) -> tuple[TrialResult, list[Tick]]:
+    """A human-partner trial as the live worker runs a pair's drive (server/runtime/worker.py,
+    `_run_pair`), without real time: the participant's driver holds keys for the "human" car, the
+    partner's for the "robot" car, both through the server's key rule; no planner runs. The partner
+    sees the drive from its own car, as the live server's mirrored frames show it to the second
+    participant: `Trial.observation(ROBOT)` is that car's view (it is `me`, its goal is `my_goal`, the
+    participant's car is `other`). Each tick records the partner's keys (`partner_keys`; '' once its
+    car has left the road), as the live drive records the second participant's."""
+    trial = Trial(protocol, spec, world, model)
+    human.reset(sub_seed(spec.seed, HUMAN_STREAM))
+    partner.reset(sub_seed(spec.seed, PARTNER_DRIVE_STREAM))
+    trial.start().partner_keys = ""
+    while not trial.done:
+        human_action, keys = _held(human, trial, HUMAN) if trial.on_road(HUMAN) else (None, "")
+        robot_action, partner_keys = _held(partner, trial, ROBOT) if trial.on_road(ROBOT) else (None, "")
+        trial.step(human_action, robot_action, keys=keys, planner=None).partner_keys = partner_keys
     return trial.result(), trial.ticks
 
 
@@ -141,12 +197,19 @@ class TrialRecord:
 
 
 def simulate_trial(protocol: Protocol, model: TaskModel, spec: TrialSpec, world: World, driver: Controller,
-                   response: ResponseModel) -> TrialRecord:
-    """Drive one trial and answer its questions; touches no database."""
+                   response: ResponseModel, partners: Partners | None = None) -> TrialRecord:
+    """Drive one trial and answer its questions; touches no database. A human-partner trial (the
+    schedule's `partner` "human") is driven with a simulated partner drawn from `partners` for it."""
     from server.planning import make_robot
 
-    robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive, model=model)
-    result, ticks = play_trial(protocol, model, spec, world, driver, robot)
+    if spec.partner == "human":
+        if partners is None:
+            raise VirtualStudyError(f"trial {spec.index} has a human partner, but no partners were given")
+        partner = partners.draw(spec.seed).make(protocol, model)
+        result, ticks = play_pair(protocol, model, spec, world, driver, partner)
+    else:
+        robot = make_robot(protocol, spec.alpha, adaptive=spec.condition.adaptive, model=model)
+        result, ticks = play_trial(protocol, model, spec, world, driver, robot)
     answers = response.answer(model, protocol.questionnaire, track_of(ticks), spec.human_goal, spec.robot_goal,
                               result.collision, np.random.default_rng(sub_seed(spec.seed, RESPONSE_STREAM)))
     return TrialRecord(spec.index, result, ticks, answers)
@@ -233,7 +296,7 @@ class Shard:
 
 def simulate_participant(protocol: Protocol, participant_id: int, public_id: str, specs: list[TrialSpec],
                          world_kind: str, human: HumanSpec, response: ResponseModel,
-                         report: Callable[[], None] | None = None) -> Shard:
+                         report: Callable[[], None] | None = None, partners: Partners | None = None) -> Shard:
     """Every trial of `specs` for one participant, in a world of its own, without a database.
 
     The same parts as a local worker's, in the same order, so the stored rows are the same. A
@@ -247,7 +310,8 @@ def simulate_participant(protocol: Protocol, participant_id: int, public_id: str
         try:
             driver = human.make(protocol, model)
             for spec in specs:
-                records.append(simulate_trial(protocol, model, spec, world, driver, response))
+                records.append(simulate_trial(protocol, model, spec, world, driver, response,
+                                              partners or Partners((human,))))
                 if report is not None:
                     report()
         finally:

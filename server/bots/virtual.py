@@ -43,6 +43,7 @@ from server.bots.drivers import DRIVERS
 # participant_public_id, sub_seed, Shard, simulate_participant and store_shard also for this module's callers
 from server.bots.participant import (  # noqa: F401
     HumanSpec,
+    Partners,
     Shard,
     VirtualStudyError,
     begin_next,
@@ -167,11 +168,12 @@ def humans_of(db: Database, participant_ids: list[int]) -> list[HumanSpec]:
 class _Worker:
     """The state of one worker process: its database, its world (each participant brings its human)."""
 
-    def __init__(self, db_url: str, world: str, response: ResponseModel, progress):
+    def __init__(self, db_url: str, world: str, response: ResponseModel, progress, partners: Partners | None = None):
         self.db = Database(db_url, pool_size=1)
         self.world_kind = world
         self.response = response
         self.progress = progress
+        self.partners = partners  # where human-partner trials draw their simulated partner (issue 29)
         self._world: World | None = None
         self._world_key: str | None = None
 
@@ -199,11 +201,12 @@ class _Worker:
         model = TaskModel.from_protocol(protocol)  # the participant's one task model
         world = self.world_for(protocol, model)
         driver = human.make(protocol, model)
+        partners = self.partners or Partners((human,))
         store_start(self.db, participant_id, person_of(public_id))
         outcomes: Counter = Counter()
         while (begun := begin_next(self.db, participant_id, protocol, self.world_kind)) is not None:
             spec, trial_id = begun
-            record = simulate_trial(protocol, model, spec, world, driver, self.response)
+            record = simulate_trial(protocol, model, spec, world, driver, self.response, partners)
             store_trial(self.db, participant_id, trial_id, record)
             outcomes[record.result.outcome] += 1
             self._report("trial", participant_id)
@@ -214,9 +217,9 @@ class _Worker:
 _worker: _Worker | None = None
 
 
-def _init_worker(db_url: str, world: str, response: ResponseModel, progress) -> None:
+def _init_worker(db_url: str, world: str, response: ResponseModel, progress, partners: Partners | None = None) -> None:
     global _worker
-    _worker = _Worker(db_url, world, response, progress)
+    _worker = _Worker(db_url, world, response, progress, partners)
 
 
 def _run_participant(job: tuple[int, HumanSpec]) -> dict:
@@ -307,14 +310,17 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
         finally:
             db.dispose()
         total = per_participant * len(ids)
+        # a human-partner trial's simulated partner: drawn from the run's population, else its human models
+        # (an existing study run on with --human: those); the participant's own model when none is known
+        partners = Partners(tuple(humans), population) if (humans or population is not None) else None
         start = time.perf_counter()
         store_seconds = 0.0
         if ray_run is None:
             summaries = _run_local(db_url, ids, jobs, world, assigned, response or ResponseModel(), total,
-                                   on_progress)
+                                   on_progress, partners)
         else:
             summaries, store_seconds = ray_run.run(db_url, ids, world, assigned, response or ResponseModel(), total,
-                                                   on_progress)
+                                                   on_progress, partners)
             jobs = max(1, min(ray_run.cpus, len(ids)))
         seconds = time.perf_counter() - start
     finally:
@@ -334,13 +340,14 @@ def run_virtual_study(db_url: str, protocol: Protocol | None, *, participants: i
 
 
 def _run_local(db_url: str, ids: list[int], jobs: int, world: str, humans: list[HumanSpec],
-               response: ResponseModel, total: int, on_progress: Callable[[int, int], None] | None) -> list[dict]:
+               response: ResponseModel, total: int, on_progress: Callable[[int, int], None] | None,
+               partners: Partners | None = None) -> list[dict]:
     """The participants in `jobs` spawned worker processes, each writing to the database itself;
-    participant `ids[k]` driven by `humans[k]`."""
+    participant `ids[k]` driven by `humans[k]`; human-partner trials' partners from `partners`."""
     ctx = mp.get_context("spawn")
     progress = ctx.Queue()
     done = 0
-    with ctx.Pool(jobs, initializer=_init_worker, initargs=(db_url, world, response, progress)) as pool:
+    with ctx.Pool(jobs, initializer=_init_worker, initargs=(db_url, world, response, progress, partners)) as pool:
         pending = pool.map_async(_run_participant, list(zip(ids, humans, strict=True)), chunksize=1)
         while True:
             try:

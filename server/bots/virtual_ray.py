@@ -28,7 +28,7 @@ import ray
 from ray.exceptions import RayError
 from ray.util.queue import Queue
 
-from server.bots.participant import HumanSpec, Shard, VirtualStudyError, simulate_participant, store_shard
+from server.bots.participant import HumanSpec, Partners, Shard, VirtualStudyError, simulate_participant, store_shard
 from server.bots.response import ResponseModel
 from server.db import Database
 from server.db.models import Participant
@@ -39,10 +39,12 @@ from study_protocol.schema import Protocol
 
 @ray.remote(max_calls=1, num_cpus=1)
 def _participant_task(protocol: Protocol, participant_id: int, public_id: str, specs: list[TrialSpec],
-                      world_kind: str, human: HumanSpec, response: ResponseModel, progress: Queue | None) -> Shard:
+                      world_kind: str, human: HumanSpec, response: ResponseModel, progress: Queue | None,
+                      partners: Partners | None = None) -> Shard:
     """One participant in a fresh worker process; one progress message per trial simulated."""
     report = None if progress is None else (lambda: progress.put(1))
-    return simulate_participant(protocol, participant_id, public_id, specs, world_kind, human, response, report)
+    return simulate_participant(protocol, participant_id, public_id, specs, world_kind, human, response, report,
+                                partners)
 
 
 def unreachable(address: str, timeout_s: float = 5.0) -> str | None:
@@ -95,7 +97,8 @@ class RayRun:
         self.owned = False
 
     def run(self, db_url: str, ids: list[int], world: str, humans: list[HumanSpec], response: ResponseModel,
-            total: int, on_progress: Callable[[int, int], None] | None) -> tuple[list[dict], float]:
+            total: int, on_progress: Callable[[int, int], None] | None,
+            partners: Partners | None = None) -> tuple[list[dict], float]:
         """Run the participants `ids` as tasks (participant `ids[k]` driven by `humans[k]`, as the local
         engine does) and store their shards as they arrive; the per-participant summaries and the
         seconds spent storing."""
@@ -125,7 +128,8 @@ class RayRun:
                         protocols[p.study_id] = (proto, ray.put(proto))
                     proto, proto_ref = protocols[p.study_id]
                     specs = flow.schedule(p)[p.current_trial_index:]
-                    ref = _participant_task.remote(proto_ref, pid, p.public_id, specs, world, human, response, progress)
+                    ref = _participant_task.remote(proto_ref, pid, p.public_id, specs, world, human, response, progress,
+                                                 partners)
                     refs[ref] = p.study_id
             pending = list(refs)
             try:

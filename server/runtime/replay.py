@@ -15,7 +15,12 @@ the draw from its seed), with the tie-break seed it implies (the trial's seed; `
 the robot's planner mode, safety layer, paper mode's budget and tie-break seed; and per tick the keys
 the participant held (``ticks.keys``, mapped to the human's action by the key rule of
 server/runtime/keys.py; a trial stored without keys, ``simulate``'s, is driven by its stored human
-actions). The replay steps the same world and compares every output of every tick (state, actions,
+actions). A pair's drive (issue 29, ``trials.partner`` "human") has the second participant's keys for the
+"robot" car (``ticks.partner_keys``) through the same key rule; where the robot planner took a car over
+(``partner_left_tick``: the "robot" car; ``left_tick``: the "human" car) a planner made and seeded at that
+tick with the stored tie-break seed drives it, as the live worker's did. The second participant's row
+points at the drive's record (``drive_trial_id``), which is what replaying it replays.
+The replay steps the same world and compares every output of every tick (state, actions,
 rewards, collision flags, the planner's value, exactness, nodes and safety layer, the estimate and the
 robot's alpha) and of the trial (outcome, collision and its cause, success, merge times, rewards,
 duration), reporting the first difference by field: on the world the trial ran in with exact float
@@ -71,16 +76,19 @@ TRIAL_COLUMNS: dict[str, str] = {
     # what the participant drove with (issue 28): a record of the page; the keys it made are the input
     "input_device": NEITHER, "input_mapping": NEITHER,
     # who drove the other car (issue 29): a robot trial ("robot", or "fallback": the robot after the lobby's
-    # timeout) is replayed as any; a pair's drive ("human") is refused (its robot car was driven by keys)
-    "partner": NEITHER, "partner_participant_id": NEITHER, "drive_trial_id": NEITHER,
-    "partner_left_tick": NEITHER, "left_tick": NEITHER, "lobby_wait_s": NEITHER,
+    # timeout) is replayed as any; a pair's drive ("human") drives its "robot" car by ticks.partner_keys,
+    # and by the planner from the tick the robot took a car over (partner_left_tick: the "robot" car;
+    # left_tick: the "human" car). The second participant's row points at the drive (drive_trial_id).
+    "partner": INPUT, "partner_left_tick": INPUT, "left_tick": INPUT, "drive_trial_id": INPUT,
+    "partner_participant_id": NEITHER, "lobby_wait_s": NEITHER,
 }
 
 # Every stored column of `ticks`, classified.
 TICK_COLUMNS: dict[str, str] = {
     "trial_id": NEITHER, "tick": NEITHER,  # the row's key (the ticks must run 0, 1, 2, ... without a gap)
     "keys": INPUT,  # the human's action (a trial stored without keys: human_action is its input)
-    "partner_keys": NEITHER,  # a pair's drive only (issue 29), which is not replayed
+    # a pair's drive (issue 29): the second participant's keys, the "robot" car's action (NULL: the robot drove)
+    "partner_keys": INPUT,
     "t": OUTPUT, "human_y": OUTPUT, "human_x": OUTPUT, "human_v": OUTPUT, "human_lane": OUTPUT,
     "robot_y": OUTPUT, "robot_x": OUTPUT, "robot_v": OUTPUT, "robot_lane": OUTPUT,
     "human_action": OUTPUT, "robot_action": OUTPUT, "human_reward": OUTPUT, "robot_reward": OUTPUT,
@@ -225,15 +233,19 @@ def load_stored(db: Database, trial_id: int) -> StoredTrial:
         trial = s.get(Trial, trial_id)
         if trial is None:
             raise ReplayError(f"no trial with id {trial_id}")
-        if trial.partner == "human":  # issue 29: the other car was a second participant's keys
-            where = "" if trial.drive_trial_id is None else f" (its drive's ticks are trial {trial.drive_trial_id}'s)"
-            raise ReplayError(f"trial {trial_id} was driven with a human partner{where}: a pair's drive is not "
-                              f"replayed (its other car was driven by a second participant's keys)")
+        notes = []
+        if trial.partner == "human" and trial.drive_trial_id is not None:
+            # the second participant of a pair's drive (issue 29): the drive's one record is the first's row
+            guest, trial = trial, s.get(Trial, trial.drive_trial_id)
+            if trial is None or trial.drive_trial_id is not None:
+                raise ReplayError(f"trial {trial_id} is the second participant's row of a pair's drive whose "
+                                  f"record (trial {guest.drive_trial_id}) is not a pair's first row")
+            notes.append(f"note: trial {trial_id} is the second participant's row of a pair's drive (they drove "
+                         f"the \"robot\" car); the drive's record, trial {trial.id}, was replayed")
         study: Study = trial.participant.study
         protocol = protocol_from_json(study.protocol_json)
         if protocol_hash(protocol) != study.protocol_hash:
             raise ReplayError(f"study {study.id}'s stored protocol does not match its hash {study.protocol_hash}")
-        notes = []
         seed = trial.tiebreak_seed
         if seed is None:
             seed = trial.seed
@@ -251,7 +263,11 @@ def load_stored(db: Database, trial_id: int) -> StoredTrial:
                for c in Trial.__table__.columns}
         cols = [c.name for c in TickRow.__table__.columns]
         rows = [dict(zip(cols, r, strict=True)) for r in s.execute(
-            select(*TickRow.__table__.columns).where(TickRow.trial_id == trial_id).order_by(TickRow.tick))]
+            select(*TickRow.__table__.columns).where(TickRow.trial_id == trial.id).order_by(TickRow.tick))]
+        if trial.partner == "human" and not rows:
+            raise ReplayError(f"trial {trial_id} was driven with a human partner and its drive has no stored ticks "
+                              f"(the second participant's row of a drive whose record was deleted with the first "
+                              f"participant's data, or a drive that stored none)")
         return StoredTrial(trial_id=trial.id, protocol=protocol, spec=spec, world=trial.world,
                            planner_mode=trial.planner_mode, safety=trial.safety or "none", tiebreak_seed=int(seed),
                            planner_budget_s=budget, outcome=trial.outcome, ticks=rows, notes=tuple(notes),
@@ -353,6 +369,97 @@ def _action(label: str | None) -> Action | None:
     return None if label is None else Action.parse(label)
 
 
+class _Drivers:
+    """Who drives each car of the replayed trial, tick by tick, as the run that stored it did.
+
+    A robot trial: the human car by the stored keys (a trial stored without keys, `simulate`'s: by its
+    stored human actions), the robot car by the planner (made and seeded before the trial starts, as
+    the worker and the headless run do). A pair's drive (issue 29; trials.partner "human"): the "human"
+    car by ``ticks.keys``, the "robot" car by ``ticks.partner_keys``, through the same key rule; a car the
+    robot took over (the "robot" car from trials.partner_left_tick, the "human" car from left_tick) by a
+    planner made and seeded with the stored tie-break seed at that tick, as the live worker's `_run_pair`
+    makes it, its call's record (the tick's planner columns) the "robot" car's when both are planned."""
+
+    def __init__(self, stored: StoredTrial, planner, report: ReplayReport):
+        self.planner = planner
+        self.report = report
+        self.lost_state = False
+        self.pair = stored.row.get("partner") == "human"
+        self.robots: dict[str, object] = {}
+        self.takeover: dict[str, int] = {}  # car -> the first tick the planner drove it
+        rows = stored.ticks
+        if not self.pair:
+            self.by_keys = any(r["keys"] for r in rows)
+            self.takeover[ROBOT] = 1
+            self.robots[ROBOT] = planner()
+            return
+        self.by_keys = True
+        if stored.row.get("left_tick") is not None:
+            self.takeover[HUMAN] = int(stored.row["left_tick"])
+        robot_from = stored.row.get("partner_left_tick")
+        if robot_from is None:  # the takeover's tick not stored (its message lost): the first tick without keys
+            robot_from = next((r["tick"] for r in rows[1:] if r["partner_keys"] is None), None)
+            if robot_from is not None:
+                report.notes.append(f"note: the pair's drive has no partner_left_tick, but no partner keys from "
+                                    f"tick {robot_from}: the robot was taken to drive the \"robot\" car from there")
+        if robot_from is not None:
+            self.takeover[ROBOT] = int(robot_from)
+        report.notes.append("a pair's drive (two participants' keys: ticks.keys and ticks.partner_keys)"
+                            + "".join(f"; the robot drove the {car!r} car from tick {k}"
+                                      for car, k in sorted(self.takeover.items())))
+
+    def planned(self, car: str, k: int) -> bool:
+        return car in self.takeover and k >= self.takeover[car]
+
+    def act(self, trial: SimTrial, row: dict, k: int):
+        """(actions by car, the stored planner call's info, whether that call was cut, a wrong input or None)."""
+        actions: dict[str, Action | None] = {HUMAN: None, ROBOT: None}
+        # whose planner call the tick's columns hold (the worker's: the "robot" car's, else the "human" car's)
+        recorder = ROBOT if self.planned(ROBOT, k) and trial.on_road(ROBOT) else HUMAN
+        info, cut = None, False
+        if self.pair:
+            expected = None if self.planned(ROBOT, k) else (row["partner_keys"] if trial.on_road(ROBOT) else "")
+            if row["partner_keys"] != expected:
+                why = (f"none: the robot drove the car from tick {self.takeover[ROBOT]}" if expected is None
+                       else "'' (the car had left the road)" if expected == "" else "a keys label")
+                return actions, None, False, ("partner_keys", row["partner_keys"], why)
+        for car in (HUMAN, ROBOT):
+            if not trial.on_road(car):
+                continue
+            if self.planned(car, k):
+                robot = self.robots.get(car)
+                if robot is None:
+                    robot = self.robots[car] = self.planner()
+                if car == recorder and row["planner_replayable"] is False:
+                    # the call found what its deadline allowed: the estimate fed as the call fed it, the
+                    # stored action driven, the generator's state after the call restored
+                    cut = True
+                    info = {**robot._estimate(trial.observation(car)), "replayable": False,
+                            "tiebreak_state": row["tiebreak_state"]}
+                    actions[car] = _action(row[f"{car}_action"])
+                    if row["tiebreak_state"]:
+                        robot.set_tiebreak_state(row["tiebreak_state"])
+                    elif not self.lost_state:
+                        self.lost_state = True
+                        self.report.notes.append(f"note: tick {k} has no stored tie-break state; later ties may differ")
+                    self.report.not_replayable.append(k)
+                else:
+                    decision = robot.act(trial.observation(car))
+                    actions[car] = decision.action
+                    if car == recorder:
+                        info = decision.info
+                continue
+            label = row["keys"] if car == HUMAN else row["partner_keys"]
+            if car == HUMAN and not self.by_keys:
+                actions[car] = _action(row["human_action"])
+                continue
+            actions[car] = _from_keys(label)
+            if actions[car] is None:
+                return actions, None, False, ("keys" if car == HUMAN else "partner_keys", label,
+                                              "not a label of held keys")
+        return actions, info, cut, None
+
+
 def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
     """Re-run the stored trial in `world` (default: the world it ran in) and compare it tick by tick:
     bit for bit on its own world, within `CROSS_WORLD_TOLERANCE` on the other."""
@@ -379,13 +486,16 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
     # No deadline in the replay: a paper-mode call that finished within its budget is the same search as
     # one without a deadline, so the replay does not depend on this machine's speed; the calls that did
     # stop at their deadline are driven from the record below.
-    robot = PlannerRobot(protocol, stored.spec.alpha, mode=stored.planner_mode, budget_s=math.inf,
-                         safety_mode=stored.safety, adaptive=stored.spec.condition.adaptive)
+    def planner() -> PlannerRobot:
+        robot = PlannerRobot(protocol, stored.spec.alpha, mode=stored.planner_mode, budget_s=math.inf,
+                             safety_mode=stored.safety, adaptive=stored.spec.condition.adaptive)
+        robot.reset(stored.tiebreak_seed)
+        return robot
+
     if stored.planner_mode == "paper" and all(r["planner_replayable"] is None for r in rows[1:]):
         report.notes.append("note: a paper-mode trial stored before calls cut by their budget were recorded: "
                             "a difference may be the time budget's, not the record's")
-    by_keys = any(r["keys"] for r in rows)  # else a trial stored without keys (simulate): its actions drive
-    robot.reset(stored.tiebreak_seed)
+    drivers = _Drivers(stored, planner, report)
     with make_world(kind, model, protocol) as w:
         trial = SimTrial(protocol, stored.spec, w, model)
         if rows[0]["tick"] != 0 or any(r["tick"] != i for i, r in enumerate(rows)):
@@ -396,7 +506,6 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
         diffs = _diff(cmp, rows[0], _replayed_row(stored.trial_id, first), TICK_OUTPUTS + TICK_RECORD)
         report.difference = Difference(0, diffs) if diffs else None
         report.ticks_compared = 1
-        lost_state = False
         for row in rows[1:]:
             if report.difference is not None:
                 return report
@@ -404,33 +513,11 @@ def replay(stored: StoredTrial, world: str | None = None) -> ReplayReport:
             if trial.done:
                 report.difference = Difference(k, [("tick", k, f"none: the replayed trial ended at tick {k - 1}")])
                 return report
-            human = None
-            if trial.on_road(HUMAN):
-                if by_keys:
-                    human = _from_keys(row["keys"])
-                    if human is None:
-                        report.difference = Difference(k, [("keys", row["keys"], "not a label of held keys")])
-                        return report
-                else:
-                    human = _action(row["human_action"])
-            robot_action, info, cut = None, None, False
-            if trial.on_road(ROBOT):
-                if row["planner_replayable"] is False:
-                    # the call found what its deadline allowed: the estimate fed as the call fed it, the
-                    # stored action driven, the generator's state after the call restored
-                    cut = True
-                    info = {**robot._estimate(trial.observation(ROBOT)), "replayable": False,
-                            "tiebreak_state": row["tiebreak_state"]}
-                    robot_action = _action(row["robot_action"])
-                    if row["tiebreak_state"]:
-                        robot.set_tiebreak_state(row["tiebreak_state"])
-                    elif not lost_state:
-                        lost_state = True
-                        report.notes.append(f"note: tick {k} has no stored tie-break state; later ties may differ")
-                    report.not_replayable.append(k)
-                else:
-                    decision = robot.act(trial.observation(ROBOT))
-                    robot_action, info = decision.action, decision.info
+            actions, info, cut, wrong = drivers.act(trial, row, k)
+            if wrong is not None:
+                report.difference = Difference(k, [wrong])
+                return report
+            human, robot_action = actions[HUMAN], actions[ROBOT]
             tick = trial.step(human, robot_action, keys=row["keys"] or "", planner=info)
             names = [f for f in TICK_OUTPUTS if not (cut and f in SEARCH_OUTPUTS)] + ([] if cut else list(TICK_RECORD))
             diffs = _diff(cmp, row, _replayed_row(stored.trial_id, tick), names)

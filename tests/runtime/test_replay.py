@@ -233,7 +233,8 @@ def test_every_stored_column_is_classified():
     assert set(r.TICK_COLUMNS) == {c.name for c in Tick.__table__.columns}
     assert set(r.TRIAL_COLUMNS.values()) <= kinds and set(r.TICK_COLUMNS.values()) <= kinds
     assert set(r.SPEC_COLUMNS) == {c for c, k in r.TRIAL_COLUMNS.items() if k == r.INPUT} - {
-        "planner_mode", "safety", "tiebreak_seed", "planner_budget_s", "world"}
+        "planner_mode", "safety", "tiebreak_seed", "planner_budget_s", "world",
+        "partner", "partner_left_tick", "left_tick", "drive_trial_id"}  # who drove the other car (issue 29)
 
 
 @pytest.fixture(scope="module")
