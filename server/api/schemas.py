@@ -160,6 +160,9 @@ class ParticipantState(BaseModel):
         "delete", description="what withdrawing does to the participant's data (the protocol's rights.on_withdraw)")
     language: str = Field("en", description="the participant's language (a BCP 47 tag of the protocol's "
                           "[languages]): the pages' words from GET /api/i18n/{language}, the texts in it")
+    pair_route: str | None = Field(None, description="the current trial has a human partner: the study's pair "
+                                   "route, which the page adds to the driving socket (?pair=) so a proxy in front "
+                                   "of several nodes sends the study's waiting participants to one node's lobby")
 
 
 class ErrorDetail(BaseModel):

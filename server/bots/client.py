@@ -445,8 +445,10 @@ class SessionBot:
 
     async def _drive_trial(self, state: dict) -> None:
         failures = 0
+        route = state.get("pair_route")  # a human-partner trial: the proxy's route to the lobby's node
+        query = f"?pair={route}" if route else ""
         while True:
-            result = await self._connection()
+            result = await self._connection(query)
             if result in ("over", "state"):
                 return
             failures += 1
@@ -456,11 +458,11 @@ class SessionBot:
             self._log(f"trial {state['trial_index']}: connection lost ({result}); reconnecting in {delay:.2f} s")
             await asyncio.sleep(delay)
 
-    async def _connection(self) -> str:
+    async def _connection(self, query: str = "") -> str:
         """One connection of the driving socket: "over" (the trial ended), "state" (the server says
         this is not the driving step) or a reason to reconnect."""
         try:
-            ws = await websockets.connect(f"{self.ws_base}/ws/p/{self.token}", open_timeout=CONNECT_TIMEOUT_S,
+            ws = await websockets.connect(f"{self.ws_base}/ws/p/{self.token}{query}", open_timeout=CONNECT_TIMEOUT_S,
                                           max_size=2**20)
         except (OSError, TimeoutError, websockets.InvalidHandshake) as exc:
             return f"connect failed: {type(exc).__name__}"

@@ -12,6 +12,7 @@ is one transaction.
 
 from __future__ import annotations
 
+import hashlib
 import secrets
 from dataclasses import dataclass
 
@@ -272,6 +273,14 @@ def choose_for(p: Participant, *, lang_param: str | None = None, accept_language
     return p.language
 
 
+def pair_route(study_link_token: str) -> str:
+    """The route of a study's human-partner drives: every participant of the study waiting for a partner
+    connects with it (`?pair=`), so a proxy in front of several nodes sends them all to one node, whose
+    lobby pairs them (deploy/nginx/merge-study.conf). A hash of the study link's token: the same for the
+    study's participants, different between studies, and not the token itself."""
+    return hashlib.sha256(b"merge-study pair route:" + study_link_token.encode()).hexdigest()[:24]
+
+
 def state(p: Participant, render_markdown) -> dict:
     proto = protocol_of(p)
     lang = language_of(p, proto)
@@ -296,6 +305,9 @@ def state(p: Participant, render_markdown) -> dict:
         "text_html": None, "questions": None, "demographics": None, "completion": None, "preview": None,
         "on_withdraw": proto.rights.on_withdraw,
         "language": lang,
+        # a human-partner trial's socket route (the page adds ?pair=...; a proxy sends a route to one node)
+        "pair_route": (pair_route(p.study.study_link_token)
+                       if idx < len(sched) and sched[idx].partner == "human" else None),
     }
     texts = {CONSENT: "consent", INSTRUCTIONS: "instructions", DEBRIEF: "debrief", SCREENED_OUT: "screened_out"}
     if p.step in texts:

@@ -8,9 +8,9 @@ study wait on this node, the timeout); a participant still alone after `[pairing
 trial with the robot (the row's `partner` is "fallback").
 
 Several nodes: pairs are formed on one node only, among the participants whose driving sockets are on
-it; nodes do not pair across the database (docs/deploy.md, "Human partners on several nodes": the proxy
-hashes sockets by participant token, so each node's lobby sees its share of the arrivals; a study with
-human partners is best run with its participants on one node).
+it; nodes do not pair across the database. The proxy sends a study's waiting participants to one node:
+their sockets carry the study's pair route (`?pair=`, flow.pair_route), which nginx hashes instead of
+the token (docs/deploy.md, "Human partners on several nodes").
 
 This module keeps the waiting list and the figures the dashboard and ops show; SessionManager
 (server/runtime/sessions.py) moves participants in and out of it, under its lock.

@@ -26,6 +26,7 @@ from server.db import Database, queries
 from server.db.models import Participant, Response, Study, Tick, Trial
 from tests.db.conftest import _libpq
 from tests.integration.live_server import quick_protocol
+from tests.pairing.helpers import pair_protocol
 from tests.scaleout.cluster import EXPIRY_S, Cluster
 
 pytestmark = [pytest.mark.integration, pytest.mark.postgres]
@@ -60,7 +61,8 @@ def cluster(pg_admin_url, tmp_path_factory):
         bots = queries.create_study(s, bots_protocol(), seed=11, status="open")
         drive = queries.create_study(s, drive_protocol(), seed=12, status="open")
         queries.create_admin(s, "experimenter", hash_password(PASSWORD))
-        links = {"bots": bots.study_link_token, "drive": drive.study_link_token}
+        pairs = queries.create_study(s, pair_protocol(timeout_s=30.0), seed=13, status="open")
+        links = {"bots": bots.study_link_token, "drive": drive.study_link_token, "pairs": pairs.study_link_token}
     c = Cluster(tmp_path_factory.mktemp("cluster"), url)
     try:
         c.start()
@@ -125,6 +127,32 @@ def test_four_bots_complete_through_nginx_each_on_one_node(cluster):
                 ticks = s.scalars(select(Tick.tick).where(Tick.trial_id == t.id).order_by(Tick.tick)).all()
                 # every tick once, none missing, at least every frame the bot was sent
                 assert ticks == list(range(len(ticks))) and len(ticks) >= log.frames > 0
+
+
+def test_participants_waiting_for_a_partner_reach_one_node_through_nginx_and_are_paired(cluster):
+    """Issue 29 on several nodes: the driving socket of a human-partner trial carries its study's pair
+    route, nginx hashes it instead of the token, so every waiting participant reaches the one node whose
+    lobby pairs them (hashed on their tokens, eight participants would spread over both nodes)."""
+    humans = [HumanSpec("gap")] * 8
+    results = asyncio.run(run_bots(cluster.nginx.base, humans, study_link=cluster.links["pairs"], seed=29))
+    for r in results:
+        assert isinstance(r, BotResult), r
+        assert r.step == "debrief" and r.completion_code, r
+    with cluster.db.session() as s:
+        study_id = s.scalar(select(Study.id).where(Study.study_link_token == cluster.links["pairs"]))
+        trials = s.scalars(select(Trial).join(Participant, Trial.participant_id == Participant.id)
+                           .where(Participant.study_id == study_id)).all()
+        assert len(trials) == 8
+        assert [t.partner for t in trials] == ["human"] * 8, [(t.partner, t.node_id, t.lobby_wait_s) for t in trials]
+        assert len({t.node_id for t in trials}) == 1 and trials[0].node_id in cluster.nodes
+        hosts = [t for t in trials if t.drive_trial_id is None]
+        guests = [t for t in trials if t.drive_trial_id is not None]
+        assert len(hosts) == len(guests) == 4 and {g.drive_trial_id for g in guests} == {h.id for h in hosts}
+        by_id = {t.participant_id: t for t in trials}
+        for g in guests:  # partners name each other
+            host = next(h for h in hosts if h.id == g.drive_trial_id)
+            assert g.partner_participant_id == host.participant_id and by_id[host.participant_id] is host
+            assert host.partner_participant_id == g.participant_id
 
 
 def _login(base: str, client: httpx.Client, *, user: str = "experimenter", password: str = PASSWORD,

@@ -60,9 +60,13 @@ const PAUSE_REASONS = {
   "partner connection lost": N_("the other participant's connection was lost"),
 };
 
-function wsUrl(token) {
+// A human-partner drive's socket carries its study's pair route (the state's `pair_route`): a proxy in
+// front of several nodes sends every socket of one route to one node, whose lobby pairs them
+// (deploy/nginx/merge-study.conf). The server itself does not read it.
+function wsUrl(token, pairRoute) {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
-  return `${scheme}://${location.host}/ws/p/${encodeURIComponent(token)}`;
+  const query = pairRoute ? `?pair=${encodeURIComponent(pairRoute)}` : "";
+  return `${scheme}://${location.host}/ws/p/${encodeURIComponent(token)}${query}`;
 }
 
 /**
@@ -82,6 +86,7 @@ class DriveSession {
   constructor({ token, state, title, onHello, onTrialOver, onStateNeeded, onEnd }) {
     this.token = token;
     this.trialIndex = state?.trial_index ?? null;
+    this.pairRoute = state?.pair_route ?? null;
     this.callbacks = { onHello, onTrialOver, onStateNeeded, onEnd };
     this.ws = null;
     this.hello = null;
@@ -491,7 +496,7 @@ class DriveSession {
     this.hello = null;
     let ws;
     try {
-      ws = new WebSocket(wsUrl(this.token));
+      ws = new WebSocket(wsUrl(this.token, this.pairRoute));
     } catch {
       this._scheduleReconnect();
       return;
