@@ -84,3 +84,43 @@ def test_two_pages_are_paired_and_drive_one_trial_with_real_keys(browser, tmp_pa
             assert (host.response.q1, host.response.q2) == (2, 1)
             assert (guest.response.q1, guest.response.q2) == (0, 2)
         db.dispose()
+
+
+def test_a_partner_closing_their_tab_mid_drive_is_replaced_by_the_robot_and_the_other_drives_on(browser, tmp_path):
+    """`[pairing] on_partner_lost = "robot"`: the second closes their tab after Go; past partner_grace_s the
+    robot drives their car from a stored tick, the first page is told and drives on to its questions."""
+    protocol = pair_protocol(timeout_s=120.0, time_cap_s=20.0, road_m=200.0, on_partner_lost="robot",
+                             partner_grace_s=2.0)
+    with live_server(tmp_path, protocol=protocol, pool_size=1) as server:
+        errors: list[str] = []
+        first = _to_drive(browser, server, "first", errors)
+        first.wait_for_function("() => document.querySelector('.drive-message-title')?.textContent"
+                                "?.startsWith('Waiting for another participant')", polling=100, timeout=WAIT_MS)
+        second = _to_drive(browser, server, "second", errors)
+        for page in (first, second):
+            page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=WAIT_MS)
+        # every text the first page's banner shows from here on (a banner may be replaced quickly)
+        first.evaluate("""() => { window.__banners = [];
+            const el = document.querySelector('#banner');
+            new MutationObserver(() => window.__banners.push(el.textContent))
+              .observe(el, {childList: true, characterData: true, subtree: true}); }""")
+        second.context.close()
+        first.wait_for_function("() => window.__banners.some(t => t.includes('The other participant has left')"
+                                " && t.includes('computer drives their car'))", polling=100, timeout=WAIT_MS)
+        _speed_up(first)
+        _answer(first, 1, 1)
+        first.wait_for_function("() => !document.querySelector('#answers-submit')", polling=100, timeout=WAIT_MS)
+        assert errors == []
+        db = server.db()
+        with db.session() as s:
+            people = {p.label: p for p in s.scalars(select(Participant)).all()}
+            rows = {label: s.scalar(select(Trial).where(Trial.participant_id == p.id)) for label, p in people.items()}
+            host, guest = rows["first"], rows["second"]
+            assert host.partner == guest.partner == "human" and guest.drive_trial_id == host.id
+            assert host.outcome is not None and host.partner_left_tick is not None and host.partner_left_tick > 0
+            ticks = s.scalars(select(Tick).where(Tick.trial_id == host.id).order_by(Tick.tick)).all()
+            # the second's keys until they left; from the stored tick on, the robot drove their car
+            assert all(k.partner_keys is not None for k in ticks[1:host.partner_left_tick])
+            assert all(k.partner_keys is None for k in ticks[host.partner_left_tick:] if k.robot_action is not None)
+            assert (host.response.q1, host.response.q2) == (1, 1)
+        db.dispose()
