@@ -16,7 +16,7 @@ from server.db import queries
 from server.runtime import flow
 from server.runtime import messages as m
 from server.runtime.pool import PoolFull
-from server.runtime.sessions import LIVE_ELSEWHERE, SessionManager
+from server.runtime.sessions import LEAVING, LIVE_ELSEWHERE, SessionManager
 
 router = APIRouter(tags=["driving"])
 
@@ -88,7 +88,7 @@ async def drive(ws: WebSocket, token: str) -> None:
     try:
         live = await manager.attach(token, pid, ws)
     except flow.FlowError as exc:
-        if exc.code == LIVE_ELSEWHERE:  # its node is alive: the page retries (the proxy routes it there)
+        if exc.code in (LIVE_ELSEWHERE, LEAVING):  # its node is alive, or the withdrawal is being stored: retry
             return await _refuse(ws, CLOSE_TRY_AGAIN, exc.message, exc.code)
         code = {404: CLOSE_UNKNOWN, 410: CLOSE_FINISHED}.get(exc.status, CLOSE_NOT_DRIVING)
         return await _refuse(ws, code, exc.message, exc.code)

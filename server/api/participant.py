@@ -142,8 +142,6 @@ async def post_withdraw(token: str, body: WithdrawIn, request: Request) -> Parti
             return p.id, p.withdrawn_at is not None or p.data_deleted_at is not None
 
     pid, gone = await asyncio.to_thread(lookup)
-    if not gone:
-        await request.app.state.sessions.stop(pid, "the participant withdrew")
 
     def commit() -> ParticipantState:
         with db.session() as s:
@@ -152,7 +150,11 @@ async def post_withdraw(token: str, body: WithdrawIn, request: Request) -> Parti
             s.flush()
             return _state(p)
 
-    return await asyncio.to_thread(commit)
+    sessions = request.app.state.sessions
+    async with sessions.leaving(pid):  # no next drive begins between the stop and the commit
+        if not gone:
+            await sessions.stop(pid, "the participant withdrew")
+        return await asyncio.to_thread(commit)
 
 
 @router.post("/api/p/{token}/trials/{trial_index}/client", response_model=ClientStoredOut, status_code=201,

@@ -25,6 +25,7 @@ planner takes their car over (TakeOver) and the other drives on, or the drive is
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import time
@@ -56,6 +57,7 @@ STOP_WAIT_S = 15.0  # how long `stop` waits for the worker to store the stopped 
 # the tick is split into this many phases; each drive of the node takes the least used one
 PHASE_SLOTS = 20
 LIVE_ELSEWHERE = "live_elsewhere"  # FlowError code: the trial runs on another live node
+LEAVING = "leaving"  # FlowError code: the participant's withdrawal (or deletion) is being stored: try again
 
 
 @dataclass
@@ -206,6 +208,7 @@ class SessionManager:
         self._locks: dict[int, asyncio.Lock] = {}
         self.timing = TickTiming()
         self.remote_spectators: dict[str, set[asyncio.Queue]] = {}  # public id -> queues of local sockets
+        self._leaving: set[int] = set()  # participants whose withdrawal or deletion is being stored (`leaving`)
         self.lobby = Lobby()  # human partners (issue 29): who waits for a partner on this node
         self._lobby_lock = asyncio.Lock()  # taken after a participant's lock, never before
 
@@ -361,6 +364,8 @@ class SessionManager:
                         await _close(old, CLOSE_REPLACED, "replaced by a newer connection")
                     await self._send(waiting, self.lobby.status(waiting))
                     return waiting
+            if participant_id in self._leaving:  # no new drive between the stop and the withdrawal's commit
+                raise flow.FlowError(409, LEAVING, "you are leaving the study: try again in a moment")
             begun = await asyncio.to_thread(self._begin_drive, token)
             pid, public_id, trial_id, spec, protocol, study_id, lobby = begun
             if lobby:
@@ -564,6 +569,17 @@ class SessionManager:
             await asyncio.to_thread(self._flush_key_events, lt)
         except Exception:  # kept in memory: the trial's end stores them
             log.exception("could not store the key events of trial %s", lt.trial_id)
+
+    @contextlib.asynccontextmanager
+    async def leaving(self, participant_id: int):
+        """While the participant's withdrawal (or the deletion of their data) is stopped and stored: no new
+        drive begins for them (`attach` answers "try again"). Without it, a page told that the stopped
+        trial ended could open the next trial before the withdrawal's commit, and drive it to the end."""
+        self._leaving.add(participant_id)
+        try:
+            yield
+        finally:
+            self._leaving.discard(participant_id)
 
     async def stop(self, participant_id: int, reason: str) -> bool:
         """Stop the participant's running trial for good (a withdrawal, a deletion): the worker

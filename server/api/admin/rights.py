@@ -44,7 +44,7 @@ async def delete_participant(public_id: PublicId, body: DeleteIn, admin: Current
             return p.id
 
     pid = await asyncio.to_thread(lookup)
-    await request.app.state.sessions.stop(pid, "the experimenter deleted the participant's data")
+    sessions = request.app.state.sessions
 
     def commit() -> DeletionOut:
         with db.session() as s:
@@ -55,7 +55,9 @@ async def delete_participant(public_id: PublicId, body: DeleteIn, admin: Current
             queries.log_event(s, p, "data_deleted", "by the experimenter")  # the participant's own log restarts
             return _out(row)
 
-    return await asyncio.to_thread(commit)
+    async with sessions.leaving(pid):  # no next drive begins between the stop and the deletion
+        await sessions.stop(pid, "the experimenter deleted the participant's data")
+        return await asyncio.to_thread(commit)
 
 
 @router.get("/studies/{study_id}/deletions", response_model=list[DeletionOut], responses=ERRORS)
