@@ -7,7 +7,8 @@ subprocess with TREE first on sys.path (asserted: the imported `server` is TREE'
 command fingerprints the tree before and after a change:
 
 - ``ticks``: SHA-256 of the tick records (every tick's `as_dict()`, the planner's timings left out:
-  `elapsed_ms`, `estimator_ms`, any `*_ms`: the wall clock's) and results of 60 headless trials: 44
+  `elapsed_ms`, `estimator_ms`, any `*_ms`: the wall clock's; a robot trial's `partner_keys: None`
+  left out too, so trees from before issue 29 compare) and results of 60 headless trials: 44
   through `server.runtime.headless.simulate_one` (the paper protocol, its road lengths and alphas in
   turn, the human driver models of server/bots/drivers.py in turn, 40 on the kinematic world and 4 on
   SUMO), 16 through `server.bots.participant.simulate_participant` (the virtual study's path, with
@@ -77,6 +78,8 @@ def _tick_digest(ticks, result) -> str:
         d = t.as_dict() if hasattr(t, "as_dict") else dict(t)
         if d.get("planner"):
             d["planner"] = {k: v for k, v in d["planner"].items() if not k.endswith("_ms")}
+        if "partner_keys" in d and d["partner_keys"] is None:
+            del d["partner_keys"]  # a robot trial's tick (the field came with issue 29): as it was before it
         rows.append(d)
     return _sha(json.dumps({"ticks": rows, "result": result}, sort_keys=True))
 

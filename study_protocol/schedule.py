@@ -123,11 +123,7 @@ def between_view(protocol: Protocol, study_seed: int, ordinal: int) -> str:
     views = protocol.view.views
     if protocol.view.design != "between":
         return views[0]
-    if ordinal < 0:
-        raise ValueError(f"participant ordinal {ordinal} is negative")
-    block, position = divmod(int(ordinal), len(views))
-    order = _rng(study_seed, f"view-block:{block}").permutation(len(views))
-    return views[int(order[position])]
+    return _permuted_block(views, study_seed, ordinal, "view-block")
 
 
 def _views(protocol: Protocol, rng: np.random.Generator, n: int) -> list[str]:
@@ -173,11 +169,17 @@ def between_partner(protocol: Protocol, study_seed: int, ordinal: int) -> str:
     partners = protocol.conditions.partners
     if not protocol.human_partners or protocol.pairing_settings.design != "between":
         return partners[0]
+    return _permuted_block(partners, study_seed, ordinal, "partner-block")
+
+
+def _permuted_block(levels: list[str], study_seed: int, ordinal: int, stream: str) -> str:
+    """The level of participant number ``ordinal`` in permuted blocks of len(levels) in join order,
+    each block's order drawn from the study seed on its own stream (``stream:block``)."""
     if ordinal < 0:
         raise ValueError(f"participant ordinal {ordinal} is negative")
-    block, position = divmod(int(ordinal), len(partners))
-    order = _rng(study_seed, f"partner-block:{block}").permutation(len(partners))
-    return partners[int(order[position])]
+    block, position = divmod(int(ordinal), len(levels))
+    order = _rng(study_seed, f"{stream}:{block}").permutation(len(levels))
+    return levels[int(order[position])]
 
 
 def _partners(protocol: Protocol, study_seed: int, participant_key: str, n: int,

@@ -23,6 +23,10 @@ CAR_LENGTH_M = 5.0  # the protocol's car.length_m
 CLEAR_M = CAR_LENGTH_M + 1.0  # the other car this far ahead or behind is clear of the participant's
 ROAD_M = 400.0  # the drives' road
 FAR_M = 14.0  # ... and at most this far when the car is checked in its picture
+# The robot is a planner, not a script: on a busy machine a key can reach the server a few ticks late,
+# and a selfish robot may then merge behind a participant who brakes instead of passing. Such a drive
+# shows no car ahead to check; the next drive of its kind is watched instead (two of each kind).
+DRIVES = 4
 
 
 def _rgb(colour: str) -> np.ndarray:
@@ -30,13 +34,14 @@ def _rgb(colour: str) -> np.ndarray:
 
 
 def _first_person_protocol():
-    """Two drives in the first-person view (no practice; a 3 s countdown, in which the test holds its key
+    """Drives in the first-person view (no practice; a 3 s countdown, in which the test holds its key
     down; a 400 m road, long enough for the robot to get ahead or behind and signal before the drive
     ends; a 60 s time cap), the cars starting
-    side by side, the participant's at 15 m/s and the robot's at 12: one with a selfish robot
-    (alpha 1), which does not hold back when the participant brakes, one with a considerate robot (alpha
-    0.2), which lets a participant who speeds up pass (balanced: one of each, in either order)."""
-    p = quick_protocol(countdown_s=3, trials=2, alphas=[0.2, 1.0], practice_road_m=ROAD_M, time_cap_s=60.0)
+    side by side, the participant's at 15 m/s and the robot's at 12: with a selfish robot (alpha 1),
+    which does not hold back when the participant brakes, or a considerate robot (alpha 0.2), which
+    lets a participant who speeds up pass (balanced: DRIVES // 2 of each, in any order)."""
+    p = quick_protocol(countdown_s=3, trials=DRIVES, alphas=[0.2, 1.0], practice_road_m=ROAD_M,
+                       time_cap_s=60.0)
     return p.model_copy(update={
         "start": p.start.model_copy(update={"robot_speed_mean_mps": 12.0, "robot_speed_sd_mps": 0.0}),
         "conditions": p.conditions.model_copy(update={"road_lengths_m": [ROAD_M]}),
@@ -160,14 +165,14 @@ def _arm(page, ahead: bool, lamps: set) -> None:
 
 def _watched(page, key: str, ahead: bool) -> dict:
     """With `key` held, wait (on the page's state, never on the clock) until the watch is done or the
-    drive draws no more; then let go of the key. Returns the watch's record."""
+    drive draws no more; then let go of the key. Returns the watch's record (`done` false: the drive
+    ended before the robot got ahead or behind)."""
     try:
         page.wait_for_function(WATCH_OVER, polling=100, timeout=180_000)
     finally:
         page.keyboard.up(key)
     w = page.evaluate("() => window.__fpWatch")
     assert w["error"] is None, w["error"]
-    assert w["done"], f"the drive ended before the robot got {'ahead' if ahead else 'behind'}: gap {w['gap']}"
     return w
 
 
@@ -207,8 +212,10 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
     page.wait_for_selector("#instructions-start")
     page.goto(page.url.split("?")[0] + "?debug=view")  # the test hook; the server keeps the step
     page.click("#instructions-start")
-    lamps, seen = set(), set()
-    for index in (0, 1):
+    lamps, seen, missed = set(), set(), []
+    for index in range(DRIVES):
+        if seen == {"ahead", "behind"} and lamps == {"lit", "dark"}:
+            break
         if index:
             # on to the end of the road (the drive ends when both cars have left it, or at the time cap)
             page.keyboard.down("ArrowUp")
@@ -234,6 +241,9 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
         page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=120_000)
         assert page.evaluate("() => window.__driveDebug.viewKind") == "first-person"
         w = _watched(page, key, ahead)
+        if not w["done"]:  # the robot did not get there in this drive: no moment to check in it
+            missed.append(f"drive {index}: the robot did not get {'ahead' if ahead else 'behind'}, gap {w['gap']}")
+            continue
         assert w["car"] is not None, w
         assert w["car"]["where"] in (("main",) if ahead else ("rear", "left", "right")), w["car"]
         _check_car(w["car"], colour)
@@ -243,7 +253,7 @@ def test_first_person_drive_shows_the_other_car_ahead_and_in_a_mirror(browser, s
                  + "".join({"lit": "*", "dark": ".", None: "?"}[_lamp_state(x["px"])] for x in w["lamp"]["shots"])
                  if w["lamp"] else "; no lamp"))
         seen.add("ahead" if ahead else "behind")
-    assert seen == {"ahead", "behind"}
+    assert seen == {"ahead", "behind"}, missed
     # the lamp's spot was seen both lit and dark while the robot signalled: the indicator blinks
     assert lamps == {"lit", "dark"}, lamps
     assert errors == []

@@ -30,6 +30,29 @@ def _to_drive(browser, server, label: str, errors: list[str]):
     return page
 
 
+def _paired(browser, server, errors: list[str]):
+    """Two pages, "first" and "second", paired in the lobby: the first waits there and its page says so
+    (with its wait), then the second arrives; returns both once both drives are past the countdown."""
+    first = _to_drive(browser, server, "first", errors)
+    first.wait_for_function("() => document.querySelector('.drive-message-title')?.textContent"
+                            "?.startsWith('Waiting for another participant')", polling=100, timeout=WAIT_MS)
+    first.wait_for_function("() => /Waiting for [1-9]/.test(document.body.innerText)", polling=100,
+                            timeout=WAIT_MS)
+    second = _to_drive(browser, server, "second", errors)
+    for page in (first, second):  # both get the drive: countdown, then Go
+        page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=WAIT_MS)
+    return first, second
+
+
+def _host_and_guest(s) -> tuple[Trial, Trial]:
+    """The first's and the second's trial rows, one drive: the first's row holds it."""
+    people = {p.label: p for p in s.scalars(select(Participant)).all()}
+    rows = {label: s.scalar(select(Trial).where(Trial.participant_id == p.id)) for label, p in people.items()}
+    host, guest = rows["first"], rows["second"]
+    assert host.partner == guest.partner == "human" and guest.drive_trial_id == host.id
+    return host, guest
+
+
 def _speed_up(page) -> None:
     """Hold ArrowUp until this page's own car (its frame's `human`) has sped up, then let go."""
     page.wait_for_function("() => (window.__driveDebug?.frame?.tick ?? 0) >= 1", polling=100, timeout=WAIT_MS)
@@ -51,15 +74,7 @@ def test_two_pages_are_paired_and_drive_one_trial_with_real_keys(browser, tmp_pa
     protocol = pair_protocol(timeout_s=120.0, time_cap_s=12.0, road_m=200.0)
     with live_server(tmp_path, protocol=protocol, pool_size=1) as server:
         errors: list[str] = []
-        first = _to_drive(browser, server, "first", errors)
-        # the first waits in the lobby, and its page says how long it has waited
-        first.wait_for_function("() => document.querySelector('.drive-message-title')?.textContent"
-                                "?.startsWith('Waiting for another participant')", polling=100, timeout=WAIT_MS)
-        first.wait_for_function("() => /Waiting for [1-9]/.test(document.body.innerText)", polling=100,
-                                timeout=WAIT_MS)
-        second = _to_drive(browser, server, "second", errors)
-        for page in (first, second):  # both get the drive: countdown, then Go
-            page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=WAIT_MS)
+        first, second = _paired(browser, server, errors)
         # each sees their own car as "you": the first's car is the second's other car and vice versa
         f1 = first.evaluate("() => window.__driveDebug.frame")
         f2 = second.evaluate("() => window.__driveDebug.frame")
@@ -73,10 +88,7 @@ def test_two_pages_are_paired_and_drive_one_trial_with_real_keys(browser, tmp_pa
         assert errors == []
         db = server.db()
         with db.session() as s:
-            people = {p.label: p for p in s.scalars(select(Participant)).all()}
-            rows = {label: s.scalar(select(Trial).where(Trial.participant_id == p.id)) for label, p in people.items()}
-            host, guest = rows["first"], rows["second"]
-            assert host.partner == guest.partner == "human" and guest.drive_trial_id == host.id
+            host, guest = _host_and_guest(s)
             ticks = s.scalars(select(Tick).where(Tick.trial_id == host.id).order_by(Tick.tick)).all()
             assert s.scalars(select(Tick).where(Tick.trial_id == guest.id)).all() == []
             # the one stored drive holds both participants' real keys
@@ -93,12 +105,7 @@ def test_a_partner_closing_their_tab_mid_drive_is_replaced_by_the_robot_and_the_
                              partner_grace_s=2.0)
     with live_server(tmp_path, protocol=protocol, pool_size=1) as server:
         errors: list[str] = []
-        first = _to_drive(browser, server, "first", errors)
-        first.wait_for_function("() => document.querySelector('.drive-message-title')?.textContent"
-                                "?.startsWith('Waiting for another participant')", polling=100, timeout=WAIT_MS)
-        second = _to_drive(browser, server, "second", errors)
-        for page in (first, second):
-            page.wait_for_selector("#countdown.countdown-go", state="attached", timeout=WAIT_MS)
+        first, second = _paired(browser, server, errors)
         # every text the first page's banner shows from here on (a banner may be replaced quickly)
         first.evaluate("""() => { window.__banners = [];
             const el = document.querySelector('#banner');
@@ -113,10 +120,7 @@ def test_a_partner_closing_their_tab_mid_drive_is_replaced_by_the_robot_and_the_
         assert errors == []
         db = server.db()
         with db.session() as s:
-            people = {p.label: p for p in s.scalars(select(Participant)).all()}
-            rows = {label: s.scalar(select(Trial).where(Trial.participant_id == p.id)) for label, p in people.items()}
-            host, guest = rows["first"], rows["second"]
-            assert host.partner == guest.partner == "human" and guest.drive_trial_id == host.id
+            host, guest = _host_and_guest(s)
             assert host.outcome is not None and host.partner_left_tick is not None and host.partner_left_tick > 0
             ticks = s.scalars(select(Tick).where(Tick.trial_id == host.id).order_by(Tick.tick)).all()
             # the second's keys until they left; from the stored tick on, the robot drove their car

@@ -2,8 +2,17 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
+
+import websockets
+
+from server.bots.client import run_bots
+from server.bots.virtual import HumanSpec
 from study_protocol.schema import DEFAULT_CONSENT_NOTICE, Condition, Protocol
 from tests.integration.live_server import quick_protocol
+
+HUMAN = HumanSpec("collaborative", {"selfishness": 0.5})  # the simulated participant of the pairing tests
 
 
 def with_partners(protocol: Protocol, partners=("robot", "human"), **pairing) -> Protocol:
@@ -29,3 +38,22 @@ def pair_protocol(*, timeout_s: float = 60.0, on_partner_lost: str = "robot", pa
     })
     return with_partners(p, partners=("human",), timeout_s=timeout_s, on_partner_lost=on_partner_lost,
                          partner_grace_s=partner_grace_s)
+
+
+async def paired_with_a_bot(srv, token: str, seed: int, *, frames: int = 3):
+    """A raw socket of participant `token` waits alone in the lobby; a session bot joins the study by its
+    link and is paired with it. Returns (the open socket, the bot's task, the lobby's first message) once
+    the socket has had `frames` frames past tick 0 of the pair's drive (its hello says the partner is a
+    human)."""
+    ws = await websockets.connect(f"{srv.ws_base}/ws/p/{token}")
+    first = json.loads(await ws.recv())
+    assert first["type"] == "lobby" and first["waiting"] == 1, first
+    link = srv.study_link.rsplit("/", 1)[1]
+    bot = asyncio.create_task(run_bots(srv.base, [HUMAN], study_link=link, seed=seed))
+    seen = 0
+    while seen < frames:
+        msg = json.loads(await ws.recv())
+        if msg["type"] == "hello":
+            assert msg["partner"] == "human", msg
+        seen += msg["type"] == "frame" and msg["tick"] > 0
+    return ws, bot, first

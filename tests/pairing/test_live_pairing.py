@@ -16,14 +16,11 @@ import websockets
 from sqlalchemy import select
 
 from server.bots.client import BotResult, run_bots
-from server.bots.virtual import HumanSpec
 from server.db.models import Event, Participant, Tick, Trial
 from tests.integration.live_server import join_and_reach_trial, live_server
-from tests.pairing.helpers import pair_protocol
+from tests.pairing.helpers import HUMAN, pair_protocol, paired_with_a_bot
 
 pytestmark = pytest.mark.integration
-
-HUMAN = HumanSpec("collaborative", {"selfishness": 0.5})
 
 
 def _rows(srv):
@@ -96,21 +93,12 @@ def test_a_partner_who_closes_mid_drive(tmp_path, on_partner_lost):
     the second (a bot) is told, and the robot drives the first's car on, or the drive is aborted."""
     protocol = pair_protocol(timeout_s=60.0, on_partner_lost=on_partner_lost, partner_grace_s=1.0)
     with live_server(tmp_path, protocol=protocol) as srv:
-        link = srv.study_link.rsplit("/", 1)[1]
         client = httpx.Client()
         token = join_and_reach_trial(srv, client)
 
         async def scenario():
-            ws = await websockets.connect(f"{srv.ws_base}/ws/p/{token}")
-            first = json.loads(await ws.recv())
-            assert first["type"] == "lobby" and first["waiting"] == 1 and first["timeout_s"] == 60.0
-            bot = asyncio.create_task(run_bots(srv.base, [HUMAN], study_link=link, seed=8))
-            frames = 0
-            while frames < 3:
-                msg = json.loads(await ws.recv())
-                if msg["type"] == "hello":
-                    assert msg["partner"] == "human"
-                frames += msg["type"] == "frame" and msg["tick"] > 0
+            ws, bot, first = await paired_with_a_bot(srv, token, seed=8)
+            assert first["timeout_s"] == 60.0
             await ws.close()  # and never comes back
             return await bot
 
@@ -164,8 +152,10 @@ def test_the_bot_command_pairs_its_participants_through_the_server(tmp_path):
 
 def test_a_partner_who_withdraws_mid_drive_is_driven_on_by_the_robot(tmp_path):
     """The second participant (a raw socket, the "robot" car) withdraws mid-drive: their socket closes with
-    4411, the robot planner drives their car from then on, and the first (a bot) is told and completes."""
-    with live_server(tmp_path, protocol=pair_protocol(timeout_s=60.0, time_cap_s=10.0, road_m=200.0)) as srv:
+    4411, the robot planner drives their car from then on, and the first (a bot) is told and completes.
+    The withdrawal is posted three frames into the drive; the 30 s time cap leaves it that long to land
+    while the drive is open, however busy the machine."""
+    with live_server(tmp_path, protocol=pair_protocol(timeout_s=60.0, time_cap_s=30.0, road_m=200.0)) as srv:
         link = srv.study_link.rsplit("/", 1)[1]
         client = httpx.Client()
         token = join_and_reach_trial(srv, client)
@@ -224,18 +214,11 @@ def test_a_reload_mid_drive_resumes_the_pairs_drive(tmp_path):
     normally for both; nobody left, nothing was taken over, no tick lost."""
     protocol = pair_protocol(timeout_s=60.0, partner_grace_s=20.0, time_cap_s=10.0, road_m=200.0)
     with live_server(tmp_path, protocol=protocol) as srv:
-        link = srv.study_link.rsplit("/", 1)[1]
         client = httpx.Client()
         token = join_and_reach_trial(srv, client)
 
         async def scenario():
-            ws = await websockets.connect(f"{srv.ws_base}/ws/p/{token}")
-            assert json.loads(await ws.recv())["type"] == "lobby"
-            bot = asyncio.create_task(run_bots(srv.base, [HUMAN], study_link=link, seed=12))
-            last = 0
-            while last < 3:
-                msg = json.loads(await ws.recv())
-                last = msg["tick"] if msg["type"] == "frame" else last
+            ws, bot, _ = await paired_with_a_bot(srv, token, seed=12)
             await ws.close()
             while not await asyncio.to_thread(_disconnected, srv, token):  # the server has paused the drive
                 await asyncio.sleep(0.05)

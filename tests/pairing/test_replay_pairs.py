@@ -7,7 +7,6 @@ replays with the planner from that tick; the FCD file holds both cars."""
 from __future__ import annotations
 
 import asyncio
-import json
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -15,20 +14,17 @@ from pathlib import Path
 
 import httpx
 import pytest
-import websockets
 from sqlalchemy import select, update
 
 from server.bots.client import BotResult, run_bots
-from server.bots.virtual import HumanSpec
 from server.db.models import Tick, Trial
 from server.runtime.replay import ReplayError, load_stored, replay, write_fcd
 from server.sim.model import Action
 from tests.integration.live_server import join_and_reach_trial, live_server
-from tests.pairing.helpers import pair_protocol
+from tests.pairing.helpers import HUMAN, pair_protocol, paired_with_a_bot
 
 pytestmark = pytest.mark.integration
 
-HUMAN = HumanSpec("collaborative", {"selfishness": 0.5})
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -108,18 +104,11 @@ def test_a_pairs_drive_whose_car_the_robot_took_over_replays_with_the_planner_fr
     robot planner drives their car from left_tick on: the replay plans it from there, bit for bit."""
     protocol = pair_protocol(timeout_s=60.0, on_partner_lost="robot", partner_grace_s=1.0)
     with live_server(tmp_path, protocol=protocol) as srv:
-        link = srv.study_link.rsplit("/", 1)[1]
         client = httpx.Client()
         token = join_and_reach_trial(srv, client)
 
         async def scenario():
-            ws = await websockets.connect(f"{srv.ws_base}/ws/p/{token}")
-            assert json.loads(await ws.recv())["type"] == "lobby"
-            bot = asyncio.create_task(run_bots(srv.base, [HUMAN], study_link=link, seed=8))
-            frames = 0
-            while frames < 3:
-                msg = json.loads(await ws.recv())
-                frames += msg["type"] == "frame" and msg["tick"] > 0
+            ws, bot, _ = await paired_with_a_bot(srv, token, seed=8)
             await ws.close()  # and never comes back
             return await bot
 
