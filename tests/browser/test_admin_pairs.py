@@ -106,6 +106,8 @@ def test_the_lobby_panel_and_the_replay_of_a_pairs_drive(browser, tmp_path):
         spectated = page.inner_text("#spectator-pair")
         assert me[:8] in spectated and "human" in spectated
         assert page.inner_text("#keys-partner") != "robot drives (participant left)"
+        # the camera follows the partner's car, not a robot's
+        assert page.inner_text('#camera option[value="robot"]') == "Follow P2 (the partner)"
         axe.check(page, "spectating a pair's drive", report)
         waiter.join(300)
         assert isinstance(waiter.result, list), waiter.result

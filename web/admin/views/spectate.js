@@ -79,6 +79,7 @@ export function render(root, [publicId]) {
   /** A pair's drive: both participants (which car is whose) and the keys each holds in the last frame. */
   function showPair() {
     pairInfo.hidden = !isPair();
+    camera.querySelector('option[value="robot"]').textContent = isPair() ? "Follow P2 (the partner)" : "Follow the robot";
     if (!isPair()) return;
     const keys = state.lastFrame?.keys ?? {};
     const held = (k) => (k == null ? "robot drives (participant left)" : k || "none");
@@ -103,6 +104,7 @@ export function render(root, [publicId]) {
       if (msg.type === "hello") {
         state.hello = msg;
         view.setConfig(msg);
+        showPair();
         if (state.hello.view && !viewPick.dataset.touched) {
           // the participant's own view, until the experimenter picks one (VR: the same seat, on the screen)
           viewPick.value = msg.view === "vr" ? "first-person" : msg.view;
