@@ -84,6 +84,9 @@ class Frame:
     # the robot's estimate of the participant's selfishness (mean, posterior, grid): for spectators only
     estimate: dict | None = None
     store_backlog: int = 0  # the worker's ticks not stored yet (its writer's backlog), for the node's load
+    # a pair's drive (issue 29): the keys that drove each car at this tick, as stored (ticks.keys for
+    # "human", ticks.partner_keys for "robot"; None: the robot planner drove that car), for spectators only
+    keys: dict | None = None
 
 
 @dataclass(frozen=True)

@@ -101,6 +101,8 @@ class LiveTrial:
     pair: LiveTrial | None = field(default=None, repr=False, compare=False)
     left: bool = False
     held_keys: str = ""  # the keys this participant's page holds now ("up+left"), for a pair's spectators
+    # the keys that drove each car at the last frame's tick, from this side (the worker's per-tick sample)
+    tick_keys: dict | None = None
 
     @property
     def owns_worker(self) -> bool:
@@ -122,11 +124,14 @@ class LiveTrial:
 
     def spectators_only(self) -> dict | None:
         """What the spectators' copy of the last frame adds to the participant's: its estimate; in a pair's
-        drive, each car's held keys from this side ("human": this participant's car; None: the robot drives)."""
+        drive, the keys that drove each car at that frame's tick, from this side ("human": this participant's
+        car; None: the robot drives it), as stored with the tick (before the first frame: the keys each
+        page holds)."""
         extra = {} if self.last_estimate is None else {"estimate": self.last_estimate}
         if self.pair is not None:
-            extra["keys"] = {"human": None if self.left else self.held_keys,
-                             "robot": None if self.pair.left else self.pair.held_keys}
+            extra["keys"] = self.tick_keys if self.tick_keys is not None else {
+                "human": None if self.left else self.held_keys,
+                "robot": None if self.pair.left else self.pair.held_keys}
         return extra or None
 
     def mirror_frame(self, data: dict) -> dict:
@@ -677,6 +682,9 @@ class SessionManager:
             if isinstance(msg, m.Frame) and lt.pair is not None:  # a pair's drive: the second's copy first
                 guest = lt.pair
                 guest.last_frame = guest.mirror_frame(msg.data)
+                if msg.keys is not None:
+                    lt.tick_keys = msg.keys
+                    guest.tick_keys = {"human": msg.keys["robot"], "robot": msg.keys["human"]}
                 if msg.data["tick"] > 0 and guest.state == "countdown":
                     guest.state = "running"
                 if not guest.left:

@@ -508,7 +508,9 @@ class SessionWorker:
                     self.conn.send(m.TookOver(cmd.trial_id, car, tick.tick))
                 stalled = store.check(time.monotonic())
                 self.conn.send(m.Frame(cmd.trial_id, frame_data(model, tick, spec.robot_goal, spec.road_length_m),
-                                       late_ms, estimate_data(protocol, info), store_backlog=store.backlog))
+                                       late_ms, estimate_data(protocol, info), store_backlog=store.backlog,
+                                       keys={"human": None if HUMAN in robots else keys,
+                                             "robot": tick.partner_keys}))
                 if stalled is not None:
                     raise _StorageStalled(stalled)
             result = trial.result()

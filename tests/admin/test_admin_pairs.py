@@ -1,6 +1,6 @@
 """The admin side of human partners (issue 29), through a real `merge-study serve` (SUMO, real uvicorn on
 loopback): the lobby route and the dashboard's lobby (who waits, by public id), the live list and the
-spectator socket of a pair's drive (both participants, both cars' held keys per frame), and the stored
+spectator socket of a pair's drive (both participants, the keys that drove both cars at each frame's tick), and the stored
 pair's drive in the trials list and the replay (both key streams, whose car is whose, the second's row
 opening the shared record). The routes need a logged-in experimenter."""
 
@@ -100,8 +100,14 @@ def test_the_admin_sees_the_lobby_the_pair_live_and_its_replay(tmp_path):
                     return
 
             watcher = asyncio.create_task(watch())
+            tapped = False
             while (msg := json.loads(await ws.recv()))["type"] != "trial_end":
-                pass
+                if not tapped and msg["type"] == "frame" and len(watched) >= 3:
+                    # a tap of Right while Up is held: the tick it falls in drives with both, though the
+                    # page holds only Up again by the time that tick's frame goes out
+                    await ws.send(json.dumps({**KEYS_UP, "right": True, "seq": 2}))
+                    await ws.send(json.dumps({**KEYS_UP, "seq": 3}))
+                    tapped = True
             await ws.close()
             await asyncio.wait_for(watcher, 30)
             return lobby, dash, rows, pairs_now, watched, await bot
@@ -150,6 +156,13 @@ def test_the_admin_sees_the_lobby_the_pair_live_and_its_replay(tmp_path):
         assert guest["trial"]["public_id"] == other and guest["drive"] == host["drive"]
         assert guest["ticks"]["tick"] == ticks["tick"] and guest["ticks"]["partner_keys"] == ticks["partner_keys"]
         assert guest["config"]["human"] == host["config"]["human"]
+        # every frame the spectator got showed the keys that drove each car at its tick, as stored
+        stored = dict(zip(ticks["tick"], zip(ticks["keys"], ticks["partner_keys"])))
+        shown = {m["tick"]: (m["keys"]["human"], m["keys"]["robot"]) for m in watched
+                 if m["type"] == "frame" and m["tick"] > 0}
+        assert shown and all(stored[t] == k for t, k in shown.items()), [(t, k, stored[t]) for t, k in shown.items()
+                                                                        if stored[t] != k][:5]
+        assert any("right" in human for human, _ in shown.values())  # the tap, seen by the spectator
         # the lobby's figures from the stored rows: one pair, nobody waiting, the waits
         after = admin.get(f"/api/admin/studies/{sid}/lobby").json()
         assert after["pairs"] == 1 and after["fallbacks"] == 0 and after["partners_left"] == 0
