@@ -108,6 +108,9 @@ def test_the_lobby_panel_and_the_replay_of_a_pairs_drive(browser, tmp_path):
         assert page.inner_text("#keys-partner") != "robot drives (participant left)"
         # the camera follows the partner's car, not a robot's
         assert page.inner_text('#camera option[value="robot"]') == "Follow P2 (the partner)"
+        assert page.is_hidden("#spectator-estimate-panel")  # no robot drives, nobody estimates
+        page.wait_for_function("() => /human partner \\(α [0-9.]+ on a takeover\\)/"
+                               ".test(document.querySelector('#spectator-info')?.textContent ?? '')", polling=100)
         axe.check(page, "spectating a pair's drive", report)
         waiter.join(300)
         assert isinstance(waiter.result, list), waiter.result
@@ -149,6 +152,10 @@ def test_the_lobby_panel_and_the_replay_of_a_pairs_drive(browser, tmp_path):
             page.wait_for_function("() => document.querySelector('#replay-keys-p1')?.textContent === 'up'",
                                    polling=100)
             assert page.inner_text("#replay-keys-p2") != "robot drove"
+            # nobody left, so no robot drove either car: no robot or estimate is described
+            assert "no robot drove" in page.inner_text("#replay-robot")
+            assert page.query_selector("#replay-estimate-panel") is None
+            assert "200 m road, human partner (α 0.6 on a takeover)" in page.inner_text("body")
             if trial_id == guest_id:
                 assert page.query_selector(f'#replay-subtitle a[href="#/trials/{host_id}"]') is not None
             axe.check(page, f"replay of a pair's drive ({self_car})", report)

@@ -79,6 +79,17 @@ function pairCars(d) {
   return { self, human: d.drive.human, robot: d.drive.robot };
 }
 
+/** The outcome panel's robot row: its colour, planner and world; in a pair's drive, who drove the cars. */
+function robotText(t, pair) {
+  const swatch = h("span", { class: "swatch", style: { color: t.robot_colour } }, "■");
+  if (!pair) return [swatch, ` ${t.robot_colour} · planner ${t.planner_mode} · world ${t.world}`];
+  const took = [pair.human, pair.robot].filter((car) => car?.left_tick != null)
+    .map((car) => `${car === pair.human ? "P1" : "P2"}'s car from tick ${car.left_tick}`);
+  return [swatch, ` ${t.robot_colour} (P2's car) · `,
+    took.length ? `the robot planner (${t.planner_mode}) drove ${took.join(" and ")}` : "no robot drove",
+    ` · world ${t.world}`];
+}
+
 function carWho(car, name) {
   if (!car) return "–";
   const id = car.public_id
@@ -106,6 +117,7 @@ export async function render(root, [trialId], ctx) {
   const t = d.trial;
   const pair = pairCars(d);
   const labels = pair ? { human: "P1", robot: "P2" } : { human: "P", robot: "R" };
+  const sides = pair ? "own / partner" : "human / robot";  // the row's own car first
   ctx.setStudy(t.study_id);
   const frames = framesFromTicks(d.ticks, d.config);
   const t0 = frames.length ? frames[0].t : 0;
@@ -163,14 +175,15 @@ export async function render(root, [trialId], ctx) {
           t.response_time_s != null ? h("p", { class: "muted small" }, `answered in ${num(t.response_time_s, 1)} s`) : null),
         h("div", { class: "panel" }, h("h2", {}, "Outcome"), kv([
           ["Outcome", outcomeBadge(t.outcome)],
-          ["Condition", `${t.road_length_m} m road, α ${t.alpha}`],
+          ["Condition", pair ? `${t.road_length_m} m road, human partner (α ${t.alpha} on a takeover)`
+            : `${t.road_length_m} m road, α ${t.alpha}`],
           ["Partner", h("span", { id: "replay-partner" }, partnerText(t))],
-          ["Success (human / robot)", `${yesNo(t.human_success)} / ${yesNo(t.robot_success)}`],
+          [`Success (${sides})`, `${yesNo(t.human_success)} / ${yesNo(t.robot_success)}`],
           ["Merge time [s]", `${num(t.human_merge_time_s, 2)} / ${num(t.robot_merge_time_s, 2)}`],
           ["Reward", `${num(t.human_reward, 2)} / ${num(t.robot_reward, 2)}`],
           ["Duration", `${num(t.duration_s, 1)} s, ${frames.length} ticks`],
           ["Criticality", criticalityText(t)],
-          ["Robot", [h("span", { class: "swatch", style: { color: t.robot_colour } }, "■"), ` ${t.robot_colour} · planner ${t.planner_mode} · world ${t.world}`]],
+          ["Robot", h("span", { id: "replay-robot" }, robotText(t, pair))],
           ["Input", inputText(t)],
           ["Started", when(t.started_at, true)],
         ])),
@@ -181,8 +194,12 @@ export async function render(root, [trialId], ctx) {
           ]))
           : null,
         h("div", { class: "panel" }, h("h2", {}, "At this tick"), tickInfo),
-        h("div", { class: "panel" }, h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
-          h("p", { class: "muted small" }, "posterior over αH; white: its mean, orange dashed: the robot's α")),
+        // a pair's drive in which no robot took a car over has no estimate to show
+        pair && !(d.ticks.estimate ?? []).some((x) => x)
+          ? null
+          : h("div", { class: "panel", id: "replay-estimate-panel" },
+            h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
+            h("p", { class: "muted small" }, "posterior over αH; white: its mean, orange dashed: the robot's α")),
         h("div", { class: "panel" }, h("h2", {}, "Events"),
           d.events.length
             ? h("ul", { class: "small" }, d.events.map((e) => h("li", {}, `${when(e.at, true)} `, h("strong", {}, e.kind), e.detail ? `: ${e.detail}` : "")))

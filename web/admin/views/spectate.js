@@ -30,6 +30,10 @@ export function render(root, [publicId]) {
   const estimateCanvas = h("canvas", { id: "spectator-estimate", class: "estimate-plot", width: 220, height: 110,
     role: "img", "aria-label": "The robot's estimate of the participant's selfishness" });
   const estimate = new EstimatePlot(estimateCanvas);
+  // hidden in a pair's drive while no robot drives either car (nobody estimates then)
+  const estimatePanel = h("div", { id: "spectator-estimate-panel" },
+    h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
+    h("p", { class: "muted small" }, "posterior over αH; white: its mean, orange dashed: the robot's α"));
   const state = { ws: null, stopped: false, hello: null, timer: null, lastFrame: null, messages: 0, row: null };
   const view = new SwitchableView(canvas, null);
   const viewPick = viewSelect("spectator-view", view, (msg) => say(msg));
@@ -43,8 +47,7 @@ export function render(root, [publicId]) {
       h("section", { class: "panel" }, h("h2", {}, "Session"), info, pairInfo,
         h("div", { class: "controls" }, h("label", { class: "field" }, h("span", {}, "Camera"), camera),
           h("label", { class: "field" }, h("span", {}, "View"), viewPick)),
-        h("h2", {}, "Robot's estimate of the participant's selfishness"), estimateCanvas,
-        h("p", { class: "muted small" }, "posterior over αH; white: its mean, orange dashed: the robot's α")),
+        estimatePanel),
       h("div", { class: "stage" }, canvas, hud, overlay)),
   );
 
@@ -80,6 +83,7 @@ export function render(root, [publicId]) {
   function showPair() {
     pairInfo.hidden = !isPair();
     camera.querySelector('option[value="robot"]').textContent = isPair() ? "Follow P2 (the partner)" : "Follow the robot";
+    estimatePanel.hidden = isPair() && !state.lastFrame?.estimate;
     if (!isPair()) return;
     const keys = state.lastFrame?.keys ?? {};
     const held = (k) => (k == null ? "robot drives (participant left)" : k || "none");
@@ -161,7 +165,9 @@ export function render(root, [publicId]) {
               ["Label", row.label ?? "–"],
               ["Study", row.study_id != null ? h("a", { href: `#/studies/${row.study_id}/dashboard` }, `#${row.study_id}`) : "–"],
               ["Trial", [`${row.trial_index + 1} of ${row.trials_total} `, row.practice ? badge("practice") : null]],
-              ["Condition", `${row.road_length_m} m, α ${row.alpha}`],
+              ["Condition", row.partner === "human"
+                ? `${row.road_length_m} m, human partner (α ${row.alpha} on a takeover)`
+                : `${row.road_length_m} m, α ${row.alpha}`],
               ["Partner", row.partner === "human"
                 ? ["another participant ", h("a", { class: "mono", href: `#/live/${row.partner_public_id}` }, shortId(row.partner_public_id))]
                 : "the robot"],
