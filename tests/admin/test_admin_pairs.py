@@ -1,8 +1,8 @@
 """The admin side of human partners (issue 29), through a real `merge-study serve` (SUMO, real uvicorn on
 loopback): the lobby route and the dashboard's lobby (who waits, by public id), the live list and the
-spectator socket of a pair's drive (both participants, the keys that drove both cars at each frame's tick), and the stored
-pair's drive in the trials list and the replay (both key streams, whose car is whose, the second's row
-opening the shared record). The routes need a logged-in experimenter."""
+spectator socket of a pair's drive (both participants, the keys that drove both cars at each frame's
+tick), and the stored pair's drive in the trials list and the replay (both key streams, whose car is
+whose, the second's row opening the shared record). The routes need a logged-in experimenter."""
 
 from __future__ import annotations
 
@@ -157,7 +157,7 @@ def test_the_admin_sees_the_lobby_the_pair_live_and_its_replay(tmp_path):
         assert guest["ticks"]["tick"] == ticks["tick"] and guest["ticks"]["partner_keys"] == ticks["partner_keys"]
         assert guest["config"]["human"] == host["config"]["human"]
         # every frame the spectator got showed the keys that drove each car at its tick, as stored
-        stored = dict(zip(ticks["tick"], zip(ticks["keys"], ticks["partner_keys"])))
+        stored = dict(zip(ticks["tick"], zip(ticks["keys"], ticks["partner_keys"], strict=True), strict=True))
         shown = {m["tick"]: (m["keys"]["human"], m["keys"]["robot"]) for m in watched
                  if m["type"] == "frame" and m["tick"] > 0}
         assert shown and all(stored[t] == k for t, k in shown.items()), [(t, k, stored[t]) for t, k in shown.items()
